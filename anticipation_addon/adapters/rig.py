@@ -1,0 +1,132 @@
+"""The rig adapter: the role map stored on an armature object, and the :class:`RigModel` built from it.
+
+Everything here reads Blender and hands numpy data to :mod:`..core`; nothing here does maths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from ..core.mapping import MappingError, auto_map, check_map
+from ..core.rig import RigModel
+from ..core.roles import ROLES, RoleMap
+from ..core.skeleton import PoseChannels
+from .action_io import read_pose_channels
+from .armature import skeleton_from_armature
+
+
+class RigError(ValueError):
+    """Input that Anticipation cannot work with; the message says what is wrong and how to fix it."""
+
+
+def require_armature(obj: bpy.types.Object | None) -> bpy.types.Object:
+    """``obj`` if it is an armature object, else a RigError that says what was given."""
+    if obj is None:
+        raise RigError("no armature: select an armature object (or pass --armature NAME)")
+    if obj.type != "ARMATURE":
+        raise RigError(f"{obj.name!r} is a {obj.type.lower()} object, not an armature")
+    if not obj.data.bones:
+        raise RigError(f"armature {obj.name!r} has no bones")
+    return obj
+
+
+def active_action(obj: bpy.types.Object) -> bpy.types.Action:
+    """The armature's active action, or a RigError saying it has none."""
+    ad = obj.animation_data
+    if ad is None or ad.action is None:
+        raise RigError(f"armature {obj.name!r} has no action: import or assign the motion to work on")
+    return ad.action
+
+
+def stored_role_map(obj: bpy.types.Object) -> RoleMap | None:
+    """The role map stored on ``obj`` (``Object.anticipation_rig``), or None if it was never mapped."""
+    props = getattr(obj, "anticipation_rig", None)
+    if props is None or not props.mapped:
+        return None
+    out: RoleMap = {}
+    for item in props.roles:
+        if item.bone:
+            extra = [b.strip() for b in item.extra.split(",") if b.strip()]
+            out[item.role] = [item.bone] + extra
+    return out
+
+
+def store_role_map(obj: bpy.types.Object, role_map: RoleMap) -> None:
+    """Write ``role_map`` onto ``obj``: one entry per role of the paper, empty where the rig has none."""
+    props = obj.anticipation_rig
+    props.roles.clear()
+    for role in ROLES:
+        item = props.roles.add()
+        item.role = role
+        bones = role_map.get(role, [])
+        item.bone = bones[0] if bones else ""
+        item.extra = ", ".join(bones[1:])
+    props.mapped = True
+
+
+def role_map_for(obj: bpy.types.Object, auto: bool = True) -> RoleMap:
+    """The stored role map of ``obj`` checked against its bones, or (``auto``) a fresh automatic one.
+
+    Raises RigError naming the missing roles if the rig is not usable.
+    """
+    skel = skeleton_from_armature(obj)
+    role_map = stored_role_map(obj)
+    try:
+        if role_map is None:
+            if not auto:
+                raise RigError(f"armature {obj.name!r} is not mapped yet: run Map Rig")
+            role_map = auto_map(skel)
+        check_map(skel, role_map)
+    except MappingError as exc:
+        raise RigError(f"armature {obj.name!r}: {exc}") from None
+    return role_map
+
+
+def rig_model(obj: bpy.types.Object, auto: bool = True) -> RigModel:
+    """The pure rig model of an armature: skeleton, role map, metres per unit and mass (Section III-B)."""
+    require_armature(obj)
+    role_map = role_map_for(obj, auto=auto)
+    skel = skeleton_from_armature(obj)
+    props = getattr(obj, "anticipation_rig", None)
+    height = props.character_height if props is not None else 1.75
+    mass = props.total_mass if props is not None else 70.0
+    return RigModel.build(skel, role_map, character_height=height, total_mass=mass)
+
+
+@dataclass
+class ActionData:
+    """An action read for the core: channels of every bone over the action's frames."""
+
+    action: bpy.types.Action
+    pose: PoseChannels
+    fps: float
+    missing: dict[str, list[str]] = field(default_factory=dict)
+
+    @property
+    def frames(self) -> np.ndarray:
+        return self.pose.frames
+
+
+def scene_fps(scene: bpy.types.Scene) -> float:
+    """Frames per second of ``scene`` (fps / fps_base)."""
+    return scene.render.fps / scene.render.fps_base
+
+
+def read_action(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | None = None) -> ActionData:
+    """Read the armature's active action on ``frames`` (default: every integer frame of its range)."""
+    action = active_action(obj)
+    pose, missing = read_pose_channels(obj, action, frames)
+    return ActionData(action=action, pose=pose, fps=scene_fps(scene), missing=missing)
+
+
+def missing_channels_warning(missing: dict[str, list[str]], role_map: RoleMap) -> str | None:
+    """A one-line warning when mapped bones have no keys (their current pose is used, as Blender does)."""
+    mapped = {b for bones in role_map.values() for b in bones}
+    hit = {b: ch for b, ch in missing.items() if b in mapped and ch}
+    if not hit:
+        return None
+    parts = [f"{b} ({', '.join(ch)})" for b, ch in sorted(hit.items())]
+    return "no keys for mapped bones, their current pose is used: " + "; ".join(parts)

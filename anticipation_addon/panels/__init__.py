@@ -1,0 +1,7 @@
+"""Panels of the Anticipation add-on: 3D View sidebar, tab "Anticipation"."""
+
+from __future__ import annotations
+
+from .rig import CLASSES as _RIG
+
+CLASSES: tuple[type, ...] = _RIG

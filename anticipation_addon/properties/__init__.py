@@ -1,0 +1,23 @@
+"""Properties of the Anticipation add-on, stored in the .blend with the objects they describe.
+
+The rig map lives on the armature object (``Object.anticipation_rig``) so that it travels with the
+character and the user can edit it role by role in the sidebar.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+from .rig import ANTICIPATION_PG_rig, ANTICIPATION_PG_role
+
+CLASSES: tuple[type, ...] = (ANTICIPATION_PG_role, ANTICIPATION_PG_rig)
+
+
+def register_properties() -> None:
+    """Attach the add-on's pointer properties to Blender types (after CLASSES are registered)."""
+    bpy.types.Object.anticipation_rig = bpy.props.PointerProperty(type=ANTICIPATION_PG_rig)
+
+
+def unregister_properties() -> None:
+    """Remove what :func:`register_properties` attached."""
+    del bpy.types.Object.anticipation_rig

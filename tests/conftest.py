@@ -1,0 +1,70 @@
+"""Shared fixtures: real mocap from ../shared/mocap, imported with Blender's own BVH importer."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+#: Where the real clips live: beside the project, never inside it.  ANTICIPATION_MOCAP overrides.
+MOCAP_DIR = Path(os.environ.get("ANTICIPATION_MOCAP", ROOT.parent / "shared" / "mocap"))
+
+#: The seven clips, with their naming convention, frame rate and known metres per file unit.
+CLIPS: dict[str, dict] = {
+    "cmu_02_01_walk": {"convention": "mb_cmu", "fps": 120, "m_per_unit": 0.056444, "walk": True},
+    "cmu_131_01_start_walk_stop_3dsmax": {"convention": "max_cmu", "fps": 120, "m_per_unit": 0.056444,
+                                          "walk": True},
+    "cmu_02_05_punch_strike_ccbase_60fps": {"convention": "cc_base", "fps": 60, "m_per_unit": 0.01},
+    "eyesjapan_fighting-31-syotei-yokoyama": {"convention": "eyes", "fps": 30, "m_per_unit": 0.01},
+    "eyesjapan_karate-07-kakato_otoshi-yokoyama": {"convention": "eyes", "fps": 30, "m_per_unit": 0.01},
+    "eyesjapan_fighting-01-provocation-takiguchi": {"convention": "eyes_max", "fps": 30,
+                                                    "m_per_unit": 0.0254},
+    "eyesjapan_walk-03-sneak-yokoyama": {"convention": "eyes", "fps": 30, "m_per_unit": 0.01, "walk": True},
+}
+
+
+def clip_path(name: str) -> Path:
+    """Path of a real clip; skips the test with a clear reason when ../shared/mocap is absent."""
+    path = MOCAP_DIR / f"{name}.bvh"
+    if not path.exists():
+        pytest.skip(f"real mocap not found at {path} (the shared/mocap folder beside the project)")
+    return path
+
+
+def reset_blender() -> None:
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def import_clip(name: str):
+    """A fresh empty scene with clip ``name`` imported by Blender's BVH importer; returns the armature."""
+    import bpy
+
+    path = clip_path(name)
+    reset_blender()
+    bpy.ops.import_anim.bvh(filepath=str(path), update_scene_fps=True, update_scene_duration=True)
+    obj = bpy.context.object
+    assert obj is not None and obj.type == "ARMATURE"
+    return obj
+
+
+@pytest.fixture
+def clean_scene():
+    """An empty factory scene."""
+    reset_blender()
+    import bpy
+
+    return bpy.context.scene
+
+
+@pytest.fixture(params=sorted(CLIPS))
+def clip_name(request) -> str:
+    """Each of the seven real clips in turn."""
+    return request.param
