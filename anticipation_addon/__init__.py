@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import operators, panels, properties
+from . import operators, overlay, panels, properties
 
 #: Every class the add-on registers, in registration order (property groups first).
 CLASSES: tuple[type, ...] = properties.CLASSES + operators.CLASSES + panels.CLASSES
@@ -32,6 +32,7 @@ def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     properties.register_properties()
+    overlay.register()  # the threat path draw handler; a no-op in background mode
     if hasattr(bpy.utils, "register_cli_command"):
         _CLI_HANDLE = bpy.utils.register_cli_command("anticipation", _cli_execute)
 
@@ -41,6 +42,7 @@ def unregister() -> None:
     if _CLI_HANDLE is not None:
         bpy.utils.unregister_cli_command(_CLI_HANDLE)
         _CLI_HANDLE = None
+    overlay.unregister()
     properties.unregister_properties()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -9,15 +9,18 @@ from __future__ import annotations
 import bpy
 
 from .rig import ANTICIPATION_PG_rig, ANTICIPATION_PG_role
+from .threat import ANTICIPATION_PG_threat
 
-CLASSES: tuple[type, ...] = (ANTICIPATION_PG_role, ANTICIPATION_PG_rig)
+CLASSES: tuple[type, ...] = (ANTICIPATION_PG_role, ANTICIPATION_PG_rig, ANTICIPATION_PG_threat)
 
 
 def register_properties() -> None:
     """Attach the add-on's pointer properties to Blender types (after CLASSES are registered)."""
     bpy.types.Object.anticipation_rig = bpy.props.PointerProperty(type=ANTICIPATION_PG_rig)
+    bpy.types.Object.anticipation_threat = bpy.props.PointerProperty(type=ANTICIPATION_PG_threat)
 
 
 def unregister_properties() -> None:
     """Remove what :func:`register_properties` attached."""
+    del bpy.types.Object.anticipation_threat
     del bpy.types.Object.anticipation_rig
