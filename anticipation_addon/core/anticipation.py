@@ -1,0 +1,515 @@
+"""The anticipation poses of one threat: origination, startle and the balanced sustained pose.
+
+This module strings the paper's Sections together for one threat and one clip:
+
+1. origination pose (Section III-B): the mocap pose at the impact frame, with both feet planted: if
+   only one foot is planted there, the root and the free foot move as the mocap does over a short
+   look-ahead (10 frames at 120 Hz) and the free foot is put down on the ground with leg IK;
+2. the rules in the paper's order (Section III-C, Table I): Lean Away, Turn Away, Recoil, Block;
+3. balance (Section IV): BFGS over the pelvis position and the seven control terms toward
+   ``COM_des`` = a look-ahead frame's COM plus the brace offset toward the threat;
+4. startle (Section III-D): 0.2 of the maximum recoiled pose and 0.8 of the mocap a short look-ahead
+   after recognition, the head turned 40% toward the threat, no balance.
+
+Everything is in world units (the rig's Blender units); ``metres_per_unit`` converts the physical
+quantities (threat radius, brace offset, clearances).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import body, rules
+from .balance import PELVIS_SCALE_M, BalanceResult, Targets, balance, residuals
+from .contact import support_margin, support_polygon
+from .fk import world_matrices
+from .frame import character_frame
+from .pose import SIDES, PointRig, PoseState, rotvec_matrices
+from .rig import RigModel
+from .rules import Controls
+from .skeleton import PoseChannels
+from .threat import Threat
+
+#: Look-ahead of the paper: 10 frames at 120 Hz.
+LOOKAHEAD_S: float = 10.0 / 120.0
+#: COM_des is kept at least this far (m) inside the support polygon.
+POLYGON_MARGIN_M: float = 0.02
+#: A threat whose from-direction is more than 100 degrees from the facing comes "from behind" (Section VI).
+BEHIND_COS: float = float(np.cos(np.radians(100.0)))
+TORSO_ROLES: tuple[str, ...] = ("pelvis", "waist", "back", "neck", "head")
+
+
+def lookahead_frames(fps: float, seconds: float = LOOKAHEAD_S) -> int:
+    """The look-ahead in frames at ``fps`` (10 at 120 fps, 2 at 24 fps; at least 1)."""
+    return max(1, int(round(seconds * fps)))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Points of one frame
+
+
+def point_rig(model: RigModel, world: np.ndarray) -> PointRig:
+    """A :class:`PointRig` of one frame's world matrices (B, 4, 4): joints, body points and foot points."""
+    world = np.asarray(world, float)
+    return PointRig(model.skeleton, model.role_map, world, model.point_rig_attachments(world))
+
+
+def foot_point_indices(rig: PointRig) -> dict[str, np.ndarray]:
+    """Side -> indices of the foot contact points in ``rig``."""
+    return {s: np.array([i for n, i in rig.index.items() if n.startswith(f"foot_{s}:")], int) for s in SIDES}
+
+
+def com_weights(rig: PointRig, model: RigModel) -> np.ndarray:
+    """(N,) weights with ``COM = sum_n w_n p_n`` over the points of ``rig`` (de Leva 1996, Section IV).
+
+    :func:`.body.whole_body_com` is linear in the points once the trunk's cut points are fixed on the
+    spine polyline, and they are for every pose the rig can take: rotations and IK keep the polyline's
+    segment lengths, so the arc-length fractions stay put.  Computing the weights once makes the COM of
+    a batch of candidate poses one matrix product in the balance search.
+    """
+    table = body.DE_LEVA[model.sex]
+    masses = body.segment_masses(model.total_mass, model.sex)
+    total = sum(masses.values())
+    w = np.zeros(len(rig.names))
+    name_idx = {n: rig.index[n] for n in rig.index if not n.startswith("head:")}
+    for role in rig.role_map:
+        name_idx[role] = rig.role_point(role)
+
+    def add(name: str, weight: float) -> None:
+        w[name_idx[name]] += weight
+
+    top = "neck" if "neck" in rig.role_map else "head"
+    m, f = masses["head"] / total, table["head"][1]
+    add("head_top", m * (1 - f))
+    add(top, m * f)
+    verts = [top] + [r for r in ("back", "waist", "pelvis") if r in rig.role_map]
+    poly = [rig.positions[name_idx[v]] for v in verts]
+    poly.append(0.5 * (rig.positions[name_idx["hip_l"]] + rig.positions[name_idx["hip_r"]]))
+    seg = np.linalg.norm(np.diff(np.array(poly), axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    lengths = np.asarray(body.TRUNK_LENGTHS[model.sex], float)
+    fr = np.concatenate([[0.0], np.cumsum(lengths) / lengths.sum()]) * cum[-1]
+
+    def cut(d: float) -> list[tuple[str | tuple[str, str], float]]:
+        i = int(np.clip(np.searchsorted(cum, d, side="right") - 1, 0, len(seg) - 1))
+        t = 0.0 if seg[i] <= 0 else float(np.clip((d - cum[i]) / seg[i], 0.0, 1.0))
+        names = verts + [("hip_l", "hip_r")]
+        return [(names[i], 1 - t), (names[i + 1], t)]
+
+    def add_combo(combo, weight: float) -> None:
+        for n, c in combo:
+            if isinstance(n, tuple):
+                add(n[0], 0.5 * c * weight)
+                add(n[1], 0.5 * c * weight)
+            else:
+                add(n, c * weight)
+
+    for i, part in enumerate(body.TRUNK_PARTS):
+        m, f = masses[part] / total, table[part][1]
+        add_combo(cut(fr[i]), m * (1 - f))
+        add_combo(cut(fr[i + 1]), m * f)
+    for s in SIDES:
+        for seg_name, (a, b) in body.LIMB_SEGMENTS.items():
+            m, f = masses[f"{seg_name}_{s}"] / total, table[seg_name][1]
+            add(a.format(s=s), m * (1 - f))
+            add(b.format(s=s), m * f)
+    return w
+
+
+def com_of(rig: PointRig, model: RigModel, state: PoseState) -> np.ndarray:
+    """(K, 3) whole-body COM of a batch of candidate poses (de Leva segments, Section IV)."""
+    weights = getattr(rig, "_com_weights", None)
+    if weights is None:
+        weights = rig._com_weights = com_weights(rig, model)
+    return np.einsum("n,knj->kj", weights, state.points)
+
+
+def polygon_of(rig: PointRig, state: PoseState, i: int, ground: float, max_height: float) -> np.ndarray:
+    """(N, 2) support polygon of candidate ``i`` with both feet on the ground (Section IV)."""
+    idx = foot_point_indices(rig)
+    feet = {s: state.points[i:i + 1, idx[s]] for s in SIDES}
+    planted = {s: np.array([True]) for s in SIDES}
+    return support_polygon(feet, planted, 0, ground=ground, max_height=max_height)
+
+
+def clamp_into_polygon(p: np.ndarray, poly: np.ndarray, margin: float) -> np.ndarray:
+    """The point of the convex CCW polygon shrunk by ``margin`` nearest to ``p`` (2,); ``p`` if inside."""
+    poly = np.asarray(poly, float)
+    p = np.asarray(p, float)
+    if len(poly) < 3:
+        return poly.mean(axis=0) if len(poly) else p
+    e = np.roll(poly, -1, axis=0) - poly
+    n_in = np.stack([-e[:, 1], e[:, 0]], axis=1)
+    n_in /= np.maximum(np.linalg.norm(n_in, axis=1, keepdims=True), 1e-300)
+    off = np.sum(n_in * poly, axis=1) + margin                   # n . x >= off inside the shrunk polygon
+    if np.all(n_in @ p >= off - 1e-12):
+        return p
+    # Vertices of the shrunk polygon: intersections of consecutive offset lines.
+    verts = []
+    for i in range(len(poly)):
+        j = (i - 1) % len(poly)
+        a = np.array([n_in[j], n_in[i]])
+        if abs(np.linalg.det(a)) < 1e-12:
+            continue
+        verts.append(np.linalg.solve(a, [off[j], off[i]]))
+    verts = np.array(verts)
+    if len(verts) < 3 or not np.all(verts @ n_in.T >= off[None] - 1e-9 * max(1.0, np.abs(off).max())):
+        return poly.mean(axis=0)  # the margin swallows the polygon: use its centre
+    best, dbest = p, np.inf
+    for i in range(len(verts)):
+        a, b = verts[i], verts[(i + 1) % len(verts)]
+        ab = b - a
+        t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-300), 0.0, 1.0)
+        q = a + t * ab
+        d = np.linalg.norm(p - q)
+        if d < dbest:
+            best, dbest = q, d
+    return best
+
+
+# ----------------------------------------------------------------------------------------------------
+# The threat as the rules see it
+
+
+@dataclass
+class ThreatSetup:
+    """A threat expressed for the rules on one frame (world units; Section III-A)."""
+
+    travel: np.ndarray          # (3,) unit direction of travel at impact
+    collision: np.ndarray       # (3,) collision point
+    radius: float               # world units
+    speed: float                # m/s
+    size: float                 # 0..1
+    region: str                 # head, chest or pelvis
+    from_behind: bool
+    brace: float                # world units
+    facing: np.ndarray          # (3,) character facing on the impact frame
+    left: np.ndarray            # (3,)
+
+
+def resolve_region(threat_region: str, rig: PointRig, collision: np.ndarray) -> str:
+    """'auto' picks the body region (head, chest, pelvis) whose joint is nearest in height (Section VI)."""
+    if threat_region in ("head", "chest", "pelvis"):
+        return threat_region
+    z = collision[2]
+    cand = {"head": "head", "chest": "back", "pelvis": "pelvis"}
+    heights = {k: rig.positions[rig.role_point(r)][2] for k, r in cand.items() if r in rig.role_map}
+    return min(heights, key=lambda k: abs(heights[k] - z))
+
+
+def threat_setup(threat: Threat, model: RigModel, rig: PointRig) -> ThreatSetup:
+    """The rules' view of ``threat`` on the frame of ``rig`` (the origination pose)."""
+    mpu = model.metres_per_unit
+    state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
+    facing, left = character_frame(rig.points_dict(state))
+    facing, left = facing[0], left[0]
+    travel = np.asarray(threat.direction, float)
+    from_dir = rules.unit(rules.horizontal(-travel))
+    return ThreatSetup(
+        travel=travel, collision=np.asarray(threat.collision_point, float),
+        radius=float(threat.radius) / mpu, speed=float(threat.speed), size=float(threat.size),
+        region=resolve_region(threat.target_region, rig, threat.collision_point),
+        from_behind=bool(np.dot(from_dir, facing) < BEHIND_COS),
+        brace=float(threat.brace_offset) / mpu, facing=facing, left=left,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------
+# The rules on a batch of control terms
+
+
+def _present(rig: PointRig, role: str) -> str | None:
+    """The role that carries ``role``'s rotation on this rig (waist -> back, neck -> head when absent)."""
+    fallbacks = {"waist": ("waist", "back"), "neck": ("neck", "head"), "pelvis": ("pelvis",),
+                 "back": ("back",), "head": ("head",), "clavicle_l": ("clavicle_l", "shoulder_l"),
+                 "clavicle_r": ("clavicle_r", "shoulder_r")}
+    for r in fallbacks.get(role, (role,)):
+        if r in rig.role_map:
+            return r
+    return None
+
+
+def rule_steps(rig: PointRig, setup: ThreatSetup, c: Controls, k: int
+               ) -> list[tuple[str, np.ndarray]]:
+    """Lean Away, Turn Away and Recoil (Section III-C-1..3): ordered joint rotations of ``k`` candidates."""
+    steps: list[tuple[str, np.ndarray]] = []
+    lean = rules.lean_away(np.broadcast_to(c.lean, (k,)), setup.travel, setup.region)
+    for joint in ("pelvis", "waist", "back"):
+        r = _present(rig, joint)
+        if r is not None:
+            steps.append((r, lean[joint]))
+    phi = rules.turn_angle_needed(setup.facing, setup.travel, setup.left)
+    turn = rules.turn_away(np.broadcast_to(c.turn, (k,)), phi)
+    for joint in ("pelvis", "waist", "back", "neck"):
+        r = _present(rig, joint)
+        if r is not None:
+            steps.append((r, turn[joint]))
+    # Recoil about the torso's facing after lean and turn (the back's accumulated rotation).
+    torso = np.broadcast_to(np.eye(3), (k, 3, 3))
+    for joint in ("pelvis", "waist", "back"):
+        torso = rotvec_matrices(lean[joint]) @ torso
+    for joint in ("pelvis", "waist", "back"):
+        torso = rotvec_matrices(turn[joint]) @ torso
+    facing = torso @ setup.facing
+    for joint, rv in rules.recoil(np.broadcast_to(c.recoil, (k,)), facing).items():
+        r = _present(rig, joint)
+        if r is not None and r.startswith("clavicle"):
+            steps.append((r, rv))
+    return steps
+
+
+def block_fn(rig: PointRig, model: RigModel, setup: ThreatSetup, c: Controls, k: int,
+             active: dict[str, bool] | None = None):
+    """Block (Section III-C-4) as a callable on the points after the other rules (see PointRig.evaluate)."""
+    mpu = model.metres_per_unit
+
+    def place(pts: np.ndarray):
+        shoulders = {s: pts[:, rig.role_point(f"shoulder_{s}")] for s in SIDES}
+        head = pts[:, rig.role_point("head")]
+        reach = {"l": np.broadcast_to(c.reach_l, (k,)), "r": np.broadcast_to(c.reach_r, (k,))}
+        swivel = {"l": np.broadcast_to(c.swivel_l, (k,)), "r": np.broadcast_to(c.swivel_r, (k,))}
+        lengths = {s: sum(rig.arm_lengths[s]) for s in SIDES}
+        bt = rules.block(reach, swivel, setup.collision, setup.travel, setup.radius, shoulders, lengths,
+                         setup.left, mpu, from_behind=setup.from_behind, head=head, active=active)
+        place.active = bt.active
+        targets = {s: bt.wrist[s] for s in SIDES if bt.active[s]}
+        return targets, bt.swivel
+
+    place.active = None
+    return place
+
+
+def rules_pose(rig: PointRig, model: RigModel, setup: ThreatSetup, x: np.ndarray,
+               active: dict[str, bool] | None = None) -> tuple[PoseState, dict[str, bool]]:
+    """The rule pose of ``K`` candidates ``x`` (K, 10): pelvis offset (in 0.1 m) then the control terms."""
+    x = np.atleast_2d(x)
+    k = len(x)
+    c = Controls.from_array(x[:, 3:])
+    fn = block_fn(rig, model, setup, c, k, active)
+    offset = x[:, :3] * (PELVIS_SCALE_M / model.metres_per_unit)
+    state = rig.evaluate(k, pelvis_offset=offset, rotations=rule_steps(rig, setup, c, k),
+                         wrist_targets=fn, fix_feet=True)
+    return state, fn.active
+
+
+# ----------------------------------------------------------------------------------------------------
+# Results
+
+
+@dataclass
+class SustainedResult:
+    """The sustained pose (Sections III-C and IV) and how the balance search got there."""
+
+    rules_pose: PoseChannels            # the rules' pose before balance (Fig. 2, yellow)
+    pose: PoseChannels                  # the balanced sustained pose (Fig. 2, orange)
+    controls_before: dict[str, float]
+    controls_after: dict[str, float]
+    pelvis_offset_m: np.ndarray
+    com_before: np.ndarray
+    com_after: np.ndarray
+    com_des: np.ndarray
+    margin_before_m: float
+    margin_after_m: float
+    polygon: np.ndarray
+    balance: BalanceResult
+    blocking: dict[str, bool]
+    region: str
+    from_behind: bool
+    points: dict[str, np.ndarray] = field(default_factory=dict)   # balanced pose's named points (3,)
+    rule_points: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def report(self, metres_per_unit: float) -> dict:
+        """A JSON-ready summary (metres, degrees-free control terms, iterations, errors)."""
+        return {
+            "controls_before": self.controls_before, "controls_after": self.controls_after,
+            "pelvis_offset_m": self.pelvis_offset_m.tolist(),
+            "com_before_m": (self.com_before * metres_per_unit).tolist(),
+            "com_after_m": (self.com_after * metres_per_unit).tolist(),
+            "com_des_m": (self.com_des * metres_per_unit).tolist(),
+            "support_margin_before_m": self.margin_before_m, "support_margin_after_m": self.margin_after_m,
+            "iterations": self.balance.iterations, "evaluations": self.balance.evaluations,
+            "converged": self.balance.success, "errors_before": self.balance.errors_before,
+            "errors_after": self.balance.errors_after, "blocking": self.blocking, "region": self.region,
+            "from_behind": self.from_behind,
+        }
+
+
+def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat,
+                   com_lookahead: np.ndarray, ground: float) -> SustainedResult:
+    """The balanced sustained pose for ``threat`` from the origination pose (Sections III-C and IV).
+
+    Args:
+        model: the rig model.
+        world: (B, 4, 4) world matrices of the origination pose (both feet planted).
+        channels: its local channels (F = 1), for the bones the rules do not touch.
+        threat: the threat (world units for the collision point, metres and seconds otherwise).
+        com_lookahead: (3,) COM of the look-ahead mocap frame (Section IV).
+        ground: floor height (world units).
+    """
+    mpu = model.metres_per_unit
+    rig = point_rig(model, world)
+    setup = threat_setup(threat, model, rig)
+    c0 = rules.initial_controls(setup.speed, setup.size, from_behind=setup.from_behind)
+    x0 = np.concatenate([np.zeros(3), c0.as_array()])
+    state0, active = rules_pose(rig, model, setup, x0)
+    com0 = com_of(rig, model, state0)[0]
+    max_h = 0.03 / mpu
+    poly = polygon_of(rig, state0, 0, ground, max_h)
+    # COM_des: the look-ahead COM braced toward the threat, kept inside the support polygon.
+    toward = rules.unit(rules.horizontal(-setup.travel))
+    des = np.asarray(com_lookahead, float) + setup.brace * toward
+    des[:2] = clamp_into_polygon(des[:2], poly, POLYGON_MARGIN_M / mpu)
+    wrist_idx = {s: rig.role_point(f"wrist_{s}") for s in SIDES if active[s]}
+    torso_bones = [rig.skel.index(rig.role_map[r][0]) for r in TORSO_ROLES if r in rig.role_map]
+    torso_slots = np.array([rig.slot[b] for b in torso_bones], int)
+    feet_idx = np.concatenate([foot_point_indices(rig)[s] for s in SIDES])
+    pelvis_idx = rig.role_point("pelvis")
+    targets = Targets(com_des=des, wrists={s: state0.points[0, i] for s, i in wrist_idx.items()},
+                      torso=state0.deltas[0, torso_slots], pelvis_z=float(state0.points[0, pelvis_idx, 2]),
+                      feet=rig.positions[feet_idx])
+
+    def evaluate(xs: np.ndarray) -> dict[str, np.ndarray]:
+        st, _ = rules_pose(rig, model, setup, xs, active)
+        com = com_of(rig, model, st)
+        return residuals(st, com, targets, wrist_idx, torso_slots, pelvis_idx, feet_idx, mpu)
+
+    result = balance(evaluate, x0)
+    state1, _ = rules_pose(rig, model, setup, result.x[None], active)
+    com1 = com_of(rig, model, state1)[0]
+    c1 = Controls.from_array(result.x[3:]).clipped()
+    return SustainedResult(
+        rules_pose=rig.to_channels(state0, channels), pose=rig.to_channels(state1, channels),
+        controls_before=c0.as_dict(), controls_after=c1.as_dict(),
+        pelvis_offset_m=result.x[:3] * PELVIS_SCALE_M,
+        com_before=com0, com_after=com1, com_des=des,
+        margin_before_m=support_margin(com0[:2], poly) * mpu,
+        margin_after_m=support_margin(com1[:2], polygon_of(rig, state1, 0, ground, max_h)) * mpu,
+        polygon=poly, balance=result, blocking=active, region=setup.region, from_behind=setup.from_behind,
+        points=rig.points_dict(state1, 0), rule_points=rig.points_dict(state0, 0),
+    )
+
+
+def startle_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat) -> PoseChannels:
+    """The startle pose (Section III-D) on a look-ahead mocap frame (``world``, ``channels``).
+
+    0.2 of the way from the mocap toward the maximum recoiled pose (clavicles up, upper arms in,
+    elbows flexed, Table I maxima) and the head turned 40% of the way toward the threat; no balance.
+    """
+    rig = point_rig(model, world)
+    setup = threat_setup(threat, model, rig)
+    w = rules.STARTLE_RECOIL_WEIGHT
+    rec = rules.max_recoil(setup.facing, setup.left)
+    steps = []
+    for joint in ("clavicle_l", "clavicle_r", "shoulder_l", "shoulder_r"):
+        r = joint if joint in rig.role_map else None
+        if r is not None:
+            steps.append((r, w * rec[joint]))
+    toward = rules.unit(rules.horizontal(-setup.travel))
+    phi = np.arctan2(np.cross(setup.facing, toward)[2], np.dot(setup.facing, toward))
+    neck = _present(rig, "neck")
+    steps.append((neck, rules.startle_head_turn(phi)["neck"]))
+    flex = {s: np.array([w * rec["elbow_flex"][0]]) for s in SIDES}
+    state = rig.evaluate(1, rotations=steps, elbow_flex=flex, fix_feet=False)
+    return rig.to_channels(state, channels)
+
+
+def plant_feet(model: RigModel, world: np.ndarray, world_ahead: np.ndarray, channels: PoseChannels,
+               planted: dict[str, bool], ground: float) -> tuple[np.ndarray | None, PoseChannels, list[str]]:
+    """The origination pose with both feet planted (Section III-B).
+
+    If one foot is off the ground, the root moves as the mocap moves over the look-ahead
+    (``world_ahead``: the look-ahead frame's world matrices) and the free foot is placed at its
+    look-ahead ground position (X, Y from the look-ahead, its lowest contact point on the floor) with
+    leg IK; the planted foot stays.  Returns (new world matrices or None if unchanged, channels, notes).
+    """
+    free = [s for s in SIDES if not planted[s]]
+    if not free:
+        return None, channels, []
+    rig = point_rig(model, world)
+    ahead = point_rig(model, world_ahead)
+    pel = rig.role_point("pelvis")
+    offset = (ahead.positions[pel] - rig.positions[pel])[None]
+    targets = {}
+    notes = []
+    fidx = foot_point_indices(rig)
+    for s in SIDES:
+        a = rig.role_point(f"ankle_{s}")
+        if planted[s] and len(free) == 1:
+            targets[s] = rig.positions[a][None]
+            continue
+        tgt = ahead.positions[a].copy()
+        lowest = ahead.positions[fidx[s], 2].min() if len(fidx[s]) else tgt[2]
+        tgt[2] -= lowest - ground
+        targets[s] = tgt[None]
+        notes.append(f"planted the {'left' if s == 'l' else 'right'} foot at its look-ahead ground position")
+    state = rig.evaluate(1, pelvis_offset=offset, ankle_targets=targets, fix_feet=True)
+    ch = rig.to_channels(state, channels)
+    return world_matrices(model.skeleton, ch)[0], ch, notes
+
+
+# ----------------------------------------------------------------------------------------------------
+# One threat on one clip
+
+
+@dataclass
+class AnticipationPoses:
+    """Every pose of one threat on one clip (Sections III-B to IV), with the frames they belong to."""
+
+    impact_index: int                 # index into the clip's frames of the impact frame
+    origination: PoseChannels         # both feet planted (Section III-B)
+    sustained: SustainedResult        # rules + balance (Sections III-C, IV)
+    startle: PoseChannels | None      # Section III-D (None when the threat has no startle)
+    startle_index: int | None         # index of the mocap frame the startle is built on
+    planted_at_impact: dict[str, bool]
+    notes: list[str]
+    lookahead: int                    # frames
+
+    def report(self, model: RigModel) -> dict:
+        out = self.sustained.report(model.metres_per_unit)
+        out.update({"planted_at_impact": self.planted_at_impact, "notes": self.notes,
+                    "lookahead_frames": self.lookahead})
+        return out
+
+
+def frame_channels(pose: PoseChannels, i: int) -> PoseChannels:
+    """Frame ``i`` of ``pose`` as a one-frame :class:`PoseChannels`."""
+    return PoseChannels(pose.frames[i:i + 1].copy(), pose.location[i:i + 1].copy(),
+                        pose.rotation[i:i + 1].copy(), pose.scale[i:i + 1].copy())
+
+
+def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: float, threat: Threat,
+               planted: dict[str, np.ndarray], ground: float, startle_delay_s: float = 0.155
+               ) -> AnticipationPoses:
+    """The origination, startle and sustained poses of ``threat`` on a clip (Sections III-B to IV).
+
+    Args:
+        model: the rig model.
+        pose: the clip's channels, every frame (F).
+        world: (F, B, 4, 4) the clip's world matrices.
+        fps: frames per second (look-ahead and startle timing are in seconds).
+        threat: the threat; ``threat.impact_frame`` is a scene frame of ``pose.frames``.
+        planted: side -> (F,) planted flags of the clip; ``ground``: floor height (world units).
+        startle_delay_s: when the startle peaks after recognition (Section V-B: 130-180 ms).
+    """
+    frames = np.asarray(pose.frames, float)
+    fi = int(np.argmin(np.abs(frames - threat.impact_frame)))
+    la = lookahead_frames(fps)
+    ahead = min(fi + la, len(frames) - 1)
+    planted_fi = {s: bool(planted[s][fi]) for s in SIDES}
+    notes: list[str] = []
+    ch = frame_channels(pose, fi)
+    new_world, ch, plant_notes = plant_feet(model, world[fi], world[ahead], ch, planted_fi, ground)
+    notes += plant_notes
+    w_orig = world[fi] if new_world is None else new_world
+    com_ahead = model.com(world[ahead][None])[0]
+    sustained = sustained_pose(model, w_orig, ch, threat, com_ahead, ground)
+    startle = None
+    si = None
+    if threat.startle:
+        ttc = float(np.clip(threat.ttc, 0.25, 1.0))
+        si = int(np.clip(round(fi - (ttc - startle_delay_s) * fps) + la, 0, len(frames) - 1))
+        startle = startle_pose(model, world[si], frame_channels(pose, si), threat)
+    return AnticipationPoses(impact_index=fi, origination=ch, sustained=sustained, startle=startle,
+                             startle_index=si, planted_at_impact=planted_fi, notes=notes, lookahead=la)

@@ -1,0 +1,356 @@
+"""One frame's pose as world points moved by joint rotations and IK chains (Sections III-B, III-C, IV).
+
+The rules (:mod:`.rules`) and the balance search (:mod:`.balance`) change a handful of joints: the
+pelvis position, rotations of the pelvis, waist, back, neck, head and clavicles, and the arms and legs
+as two-bone IK chains.  Evaluating a candidate pose by full forward kinematics over every bone would be
+needlessly slow, so a :class:`PointRig` keeps the world positions of the points that matter (the heads
+of the mapped bones, plus attached points such as the head top, hand ends, toe tips and foot contact
+points) and moves them rigidly:
+
+* a rotation at a joint turns every point carried by that bone or its descendants about the joint's head;
+* a blocking arm is re-solved by two-bone IK from the (moved) shoulder to its wrist target with an elbow
+  swivel; its hand points follow the forearm rigidly;
+* the legs are two IK chains from the (moved) hips to the ankles, which stay where they are, so the feet
+  do not move (Section IV).
+
+Everything is batched over a leading axis ``K`` of candidate poses.  :meth:`PointRig.to_pose_matrices`
+turns the chosen candidate back into armature-space bone matrices for writing keys.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .fk import channels_from_pose_matrices
+from .ik import DEFAULT_POLE, two_bone_ik
+from .roles import RoleMap
+from .skeleton import PoseChannels, Skeleton
+
+#: Torso joints in the order the rules apply them (root first: each rotation acts on the last one's result).
+TORSO_ORDER: tuple[str, ...] = ("pelvis", "waist", "back", "neck", "head", "clavicle_l", "clavicle_r")
+SIDES: tuple[str, ...] = ("l", "r")
+
+
+def rotvec_matrices(rv: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotation matrices of (K, 3) rotation vectors (Rodrigues), exact and NaN-free at zero."""
+    rv = np.atleast_2d(np.asarray(rv, float))
+    theta = np.linalg.norm(rv, axis=1)
+    small = theta < 1e-12
+    k = np.where(small[:, None], 0.0, rv / np.where(small, 1.0, theta)[:, None])
+    kx, ky, kz = k[:, 0], k[:, 1], k[:, 2]
+    zero = np.zeros_like(kx)
+    km = np.stack([np.stack([zero, -kz, ky], 1), np.stack([kz, zero, -kx], 1),
+                   np.stack([-ky, kx, zero], 1)], 1)
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    eye = np.broadcast_to(np.eye(3), km.shape)
+    return eye + s * km + (1.0 - c) * (km @ km)
+
+
+def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotations turning directions ``a`` onto ``b`` (rows), the identity for degenerate rows.
+
+    ``R = I + [v]x + [v]x^2 / (1 + c)`` with ``v = a x b`` and ``c = a . b`` for unit vectors; exactly
+    opposite directions turn by pi about an axis perpendicular to ``a``.
+    """
+    a = np.atleast_2d(a)
+    b = np.atleast_2d(b)
+    na = np.linalg.norm(a, axis=1, keepdims=True)
+    nb = np.linalg.norm(b, axis=1, keepdims=True)
+    ok = (na[:, 0] > 1e-12) & (nb[:, 0] > 1e-12)
+    a = np.where(ok[:, None], a / np.maximum(na, 1e-300), [1.0, 0.0, 0.0])
+    b = np.where(ok[:, None], b / np.maximum(nb, 1e-300), [1.0, 0.0, 0.0])
+    v = np.cross(a, b)
+    c = np.sum(a * b, axis=1)
+    opposite = c < -1.0 + 1e-9
+    vx = np.zeros((len(a), 3, 3))
+    vx[:, 0, 1], vx[:, 0, 2], vx[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    vx[:, 1, 0], vx[:, 2, 0], vx[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    out = np.eye(3) + vx + (vx @ vx) / np.where(opposite, 1.0, 1.0 + c)[:, None, None]
+    if opposite.any():
+        alt = np.cross(a[opposite], [0.0, 0.0, 1.0])
+        bad = np.linalg.norm(alt, axis=1) < 1e-6
+        alt[bad] = np.cross(a[opposite][bad], [0.0, 1.0, 0.0])
+        alt /= np.linalg.norm(alt, axis=1, keepdims=True)
+        out[opposite] = rotvec_matrices(alt * np.pi)
+    return out
+
+
+def _polar(m: np.ndarray) -> np.ndarray:
+    """The nearest rotation to each 3x3 matrix (polar decomposition through the SVD)."""
+    u, _, vt = np.linalg.svd(m)
+    r = u @ vt
+    flip = np.linalg.det(r) < 0
+    if np.any(flip):
+        u[flip, :, -1] *= -1
+        r = u @ vt
+    return r
+
+
+@dataclass
+class PoseState:
+    """A batch of ``K`` evaluated candidate poses.
+
+    Attributes:
+        points: (K, N, 3) world positions of the rig's points.
+        deltas: (K, P, 3, 3) world rotation each bone of :attr:`PointRig.bones` turned by (slot order).
+        reached: chain key ('arm_l', 'leg_r', ...) -> (K,) bool, whether the IK chain met its target.
+    """
+
+    points: np.ndarray
+    deltas: np.ndarray
+    reached: dict[str, np.ndarray]
+
+
+class PointRig:
+    """A rig's points on one frame and the ways the rules and balance may move them.
+
+    Args:
+        skel: the skeleton.
+        role_map: role -> bones (own bone first, then extra bones sharing its rotation).
+        world: (B, 4, 4) world matrices of every bone on this frame.
+        attached: name -> (owner bone index, (3,) world position) of extra points carried rigidly by a
+            bone: head top, hand ends, toe tips, foot contact points, ...
+    """
+
+    def __init__(self, skel: Skeleton, role_map: RoleMap, world: np.ndarray,
+                 attached: dict[str, tuple[int, np.ndarray]]) -> None:
+        self.skel = skel
+        self.role_map = role_map
+        self.world = np.asarray(world, float)
+        chain = sorted({skel.index(b) for bones in role_map.values() for b in bones})
+        with_anc = set(chain)
+        for b in chain:
+            with_anc.update(skel.ancestors(b))
+        self.bones = sorted(with_anc)  # parents before children (skeleton order)
+        names, owners, pos = [], [], []
+        for b in self.bones:
+            names.append(f"head:{skel.names[b]}")
+            owners.append(int(skel.parents[b]))
+            pos.append(self.world[b, :3, 3])
+        for name, (owner, p) in attached.items():
+            names.append(name)
+            owners.append(int(owner))
+            pos.append(np.asarray(p, float))
+        self.names = names
+        self.index = {n: i for i, n in enumerate(names)}
+        self.owner = np.array(owners, int)
+        self.positions = np.array(pos, float)
+        # moved[b] = mask of points carried by bone b or one of its descendants; sub[b] = their slots.
+        self.slot = {b: i for i, b in enumerate(self.bones)}
+        self._desc = {b: self._descendants(b) for b in self.bones}
+        self.moved = {b: np.flatnonzero(np.isin(self.owner, list(self._desc[b]))) for b in self.bones}
+        self.sub = {b: np.array(sorted(self.slot[d] for d in self._desc[b] if d in self.slot), int)
+                    for b in self.bones}
+        # Rotation joints: role -> [(bone, fraction)] with extra bones sharing in proportion to length.
+        lengths = skel.lengths
+        self.joints: dict[str, list[tuple[int, float]]] = {}
+        for role, bones in role_map.items():
+            idx = [skel.index(b) for b in bones]
+            w = np.array([max(lengths[i], 0.0) for i in idx])
+            w = w / w.sum() if w.sum() > 0 else np.full(len(idx), 1.0 / len(idx))
+            self.joints[role] = list(zip(idx, w.tolist(), strict=True))
+        self.arm = {s: self._chain(("shoulder_" + s, "elbow_" + s, "wrist_" + s)) for s in SIDES}
+        self.leg = {s: self._chain(("hip_" + s, "knee_" + s, "ankle_" + s)) for s in SIDES}
+        self.arm_lengths = {s: self._lengths(self.arm[s]) for s in SIDES}
+        self.leg_lengths = {s: self._lengths(self.leg[s]) for s in SIDES}
+        # Points the fixed feet carry: the ankle's head and everything the ankle bone carries.
+        self.foot_mask = {s: np.union1d(self.moved[self.leg[s][2]], [self.head_point(self.leg[s][2])])
+                          for s in SIDES}
+
+    # ----------------------------------------------------------------------------------------------
+    def _descendants(self, b: int) -> set[int]:
+        out = {b}
+        for j in range(b + 1, len(self.skel)):
+            if int(self.skel.parents[j]) in out:
+                out.add(j)
+        return out
+
+    def _chain(self, roles: tuple[str, str, str]) -> tuple[int, int, int]:
+        return tuple(self.skel.index(self.role_map[r][0]) for r in roles)  # type: ignore[return-value]
+
+    def _lengths(self, chain: tuple[int, int, int]) -> tuple[float, float]:
+        a, b, c = (self.positions[self.head_point(i)] for i in chain)
+        return float(np.linalg.norm(b - a)), float(np.linalg.norm(c - b))
+
+    def head_point(self, bone: int) -> int:
+        """Index of the point at bone ``bone``'s head."""
+        return self.index[f"head:{self.skel.names[bone]}"]
+
+    def role_point(self, role: str) -> int:
+        """Index of the point at the head of the bone playing ``role``."""
+        return self.head_point(self.skel.index(self.role_map[role][0]))
+
+    def point(self, name: str) -> int:
+        return self.index[name]
+
+    # ----------------------------------------------------------------------------------------------
+    def evaluate(self, k: int, pelvis_offset: np.ndarray | None = None,
+                 rotations: list[tuple[str, np.ndarray]] | None = None,
+                 wrist_targets: dict[str, np.ndarray] | Callable | None = None,
+                 swivels: dict[str, np.ndarray] | None = None,
+                 arm_poles: dict[str, np.ndarray] | None = None,
+                 fix_feet: bool = True, ankle_targets: dict[str, np.ndarray] | None = None,
+                 elbow_flex: dict[str, np.ndarray] | None = None) -> PoseState:
+        """Move the points of ``k`` candidates (Sections III-C and IV).
+
+        Args:
+            k: batch size.
+            pelvis_offset: (K, 3) world translation of the whole body except the fixed feet.
+            rotations: ordered steps (role, (K, 3) world rotation vector), applied one after the other
+                about the role's joint (the rules' order: all of Lean Away, then Turn Away, then Recoil),
+                each split over the role's bones in proportion to their length.
+            wrist_targets: side -> (K, 3) world wrist targets for arms re-solved by IK, or a callable
+                ``f(points) -> (targets, swivels)`` called on the points after the rotations (Block
+                places the hands relative to the pose the other rules produced).
+            swivels: side -> (K,) elbow swivel (radians, 0 = the plane of ``arm_poles``, default elbow down;
+                positive turns the elbow outward, away from the body, on both sides).
+            fix_feet: keep the ankles and everything below them where they are and re-solve the legs.
+            ankle_targets: side -> (K, 3) new ankle positions (planting a foot, Section III-B); the foot
+                moves rigidly with its ankle.
+            elbow_flex: side -> (K,) extra elbow flexion (radians) about the elbow's hinge axis (startle).
+        """
+        pts = np.broadcast_to(self.positions, (k,) + self.positions.shape).copy()
+        deltas = np.broadcast_to(np.eye(3), (k, len(self.bones), 3, 3)).copy()
+        reached: dict[str, np.ndarray] = {}
+        if pelvis_offset is not None:
+            pts += np.asarray(pelvis_offset, float).reshape(k, 1, 3)
+        # Every joint rotation of every step, converted in one batch, then applied in order.
+        steps = [(bone, np.broadcast_to(np.asarray(rotvec, float), (k, 3)) * frac)
+                 for role, rotvec in rotations or () if role in self.joints
+                 for bone, frac in self.joints[role]]
+        if steps:
+            mats = rotvec_matrices(np.concatenate([rv for _, rv in steps])).reshape(len(steps), k, 3, 3)
+            for (bone, _), rot in zip(steps, mats, strict=True):
+                c = pts[:, self.head_point(bone)].copy()
+                self._turn(pts, deltas, bone, rot, c, c)
+        if elbow_flex:
+            for side, ang in elbow_flex.items():
+                sh, el, wr = self.arm[side]
+                s, e, w = (pts[:, self.head_point(i)] for i in (sh, el, wr))
+                axis = np.cross(e - s, w - e)
+                nrm = np.linalg.norm(axis, axis=1, keepdims=True)
+                fallback = np.cross(e - s, [0.0, 0.0, 1.0])
+                axis = np.where(nrm > 1e-9, axis / np.maximum(nrm, 1e-300), fallback)
+                axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
+                c = e.copy()
+                flex = rotvec_matrices(axis * np.asarray(ang, float).reshape(k, 1))
+                self._turn(pts, deltas, el, flex, c, c)
+        if callable(wrist_targets):
+            wrist_targets, swivels = wrist_targets(pts)
+        chains = []
+        for side, target in (wrist_targets or {}).items():
+            chains.append(("arm_" + side, self.arm[side], np.broadcast_to(target, (k, 3)),
+                           None if arm_poles is None else arm_poles.get(side),
+                           None if swivels is None else swivels.get(side)))
+        if fix_feet or ankle_targets:
+            for side in SIDES:
+                target = self.positions[self.head_point(self.leg[side][2])]
+                if ankle_targets and side in ankle_targets:
+                    target = ankle_targets[side]
+                chains.append(("leg_" + side, self.leg[side], np.broadcast_to(target, (k, 3)), None, None))
+        if chains:
+            self._solve_chains(pts, deltas, reached, chains)
+        return PoseState(points=pts, deltas=deltas, reached=reached)
+
+    def _turn(self, pts: np.ndarray, deltas: np.ndarray, bone: int, rot: np.ndarray,
+              centre_old: np.ndarray, centre_new: np.ndarray) -> None:
+        """Turn what bone ``bone`` carries by ``rot`` about ``centre_old``, then move it to ``centre_new``."""
+        m = self.moved[bone]
+        local = pts[:, m] - centre_old[:, None, :]
+        pts[:, m] = np.einsum("kij,knj->kni", rot, local) + centre_new[:, None, :]
+        sub = self.sub[bone]
+        deltas[:, sub] = rot[:, None] @ deltas[:, sub]
+
+    def _solve_chains(self, pts: np.ndarray, deltas: np.ndarray, reached: dict[str, np.ndarray],
+                      chains: list) -> None:
+        """Re-solve arm and leg chains by two-bone IK in one batch (Sections III-C-4, IV, V-A).
+
+        Arms: elbow swivel from ``pole`` (default elbow down), positive outward on both sides; the hand
+        follows the forearm.  Legs: the knee stays in its current plane and the foot keeps its
+        orientation at its (new) ankle position.
+        """
+        k = pts.shape[0]
+        roots, mids, ends, targets, poles, sw, l1, l2 = [], [], [], [], [], [], [], []
+        for key, (b0, b1, b2), target, pole, swivel in chains:
+            r, m, e = (pts[:, self.head_point(b)] for b in (b0, b1, b2))
+            lengths = self.arm_lengths[key[-1]] if key.startswith("arm") else self.leg_lengths[key[-1]]
+            if key.startswith("arm"):
+                p = np.broadcast_to(DEFAULT_POLE if pole is None else pole, (k, 3))
+                # "Outward" must mean away from the body on both sides: flip the sign where needed.
+                centre = pts[:, self.role_point("back")] if "back" in self.role_map else pts[:, 0]
+                outward = np.cross(target - r, p)
+                sign = np.where(np.sum(outward * (r - centre), axis=1) >= 0, 1.0, -1.0)
+                sw.append(sign * (0.0 if swivel is None else np.broadcast_to(swivel, (k,))))
+            else:
+                axis = target - r
+                axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
+                off = (m - r) - np.sum((m - r) * axis, axis=1, keepdims=True) * axis
+                p = off
+                sw.append(np.zeros(k))
+            roots.append(r)
+            mids.append(m)
+            ends.append(e)
+            targets.append(target)
+            poles.append(p)
+            l1.append(np.full(k, lengths[0]))
+            l2.append(np.full(k, lengths[1]))
+        cat = np.concatenate
+        r, m_old, e_old = cat(roots), cat(mids), cat(ends)
+        mid, end, ok = two_bone_ik(r, cat(l1), cat(l2), cat(targets), pole=cat(poles), swivel=cat(sw))
+        a1 = shortest_arc(m_old - r, mid - r)
+        e1 = r + np.einsum("kij,kj->ki", a1, e_old - r)
+        a2 = shortest_arc(e1 - mid, end - mid)
+        for j, (key, (b0, b1, b2), _t, _p, _s) in enumerate(chains):
+            rows = slice(j * k, (j + 1) * k)
+            reached[key] = ok[rows]
+            self._turn(pts, deltas, b0, a1[rows], r[rows], r[rows])
+            self._turn(pts, deltas, b1, a2[rows], mid[rows], mid[rows])
+            if key.startswith("leg"):
+                # The foot keeps its origination orientation and sits at its (reached) ankle position.
+                mask = self.foot_mask[key[-1]]
+                deltas[:, self.sub[b2]] = np.eye(3)
+                a0 = self.positions[self.head_point(b2)]
+                pts[:, mask] = self.positions[mask][None] + (end[rows] - a0)[:, None, :]
+
+    def points_dict(self, state: PoseState, i: int | None = None) -> dict[str, np.ndarray]:
+        """Role joint positions and attached points of ``state`` as a dict (K, 3) (or (3,) for ``i``)."""
+        out = {}
+        for role, bones in self.role_map.items():
+            out[role] = state.points[:, self.head_point(self.skel.index(bones[0]))]
+        for name, j in self.index.items():
+            if not name.startswith("head:"):
+                out[name] = state.points[:, j]
+        if i is not None:
+            out = {k: v[i] for k, v in out.items()}
+        return out
+
+    def to_channels(self, state: PoseState, channels: PoseChannels, i: int = 0) -> PoseChannels:
+        """Local channels (one frame) of candidate ``i``, ready to key (inverse FK of the moved bones).
+
+        Bones in the point set get their new world orientation (their delta times their old one) and
+        their new head, and :func:`.fk.channels_from_pose_matrices` turns that into channels; every other
+        bone (fingers, twist and face bones) keeps its channels from ``channels`` (the frame's own, F = 1)
+        and so follows its parent.  With a non-uniformly scaled armature object the world deltas are taken
+        to armature space and orthonormalised (the nearest rotation).
+        """
+        skel = self.skel
+        obj = skel.object_matrix
+        obj3 = obj[:3, :3]
+        obj_inv = np.linalg.inv(obj)
+        arm_deltas = _polar(np.linalg.inv(obj3)[None] @ state.deltas[i] @ obj3[None])
+        mats = np.broadcast_to(np.eye(4), (1, len(skel), 4, 4)).copy()
+        bones = np.array(self.bones, int)
+        old_arm = obj_inv[None] @ self.world[bones]
+        mats[0, bones, :3, :3] = arm_deltas @ old_arm[:, :3, :3]
+        heads = state.points[i, [self.head_point(b) for b in self.bones]]
+        mats[0, bones, :3, 3] = heads @ obj_inv[:3, :3].T + obj_inv[:3, 3]
+        new = channels_from_pose_matrices(skel, mats, channels.frames[:1])
+        out = PoseChannels(channels.frames[:1].copy(), channels.location[:1].copy(),
+                           channels.rotation[:1].copy(), channels.scale[:1].copy())
+        out.location[0, bones] = new.location[0, bones]
+        out.rotation[0, bones] = new.rotation[0, bones]
+        out.scale[0, bones] = new.scale[0, bones]
+        return out

@@ -1,0 +1,297 @@
+"""The four defensive rules of the sustained pose, and the startle (Sections III-C, III-D, VI).
+
+Each rule turns the threat and the character's frame into joint rotations (world-space rotation
+vectors, radians, about the joint's head) or hand targets.  They are applied, in the paper's order,
+Lean Away, Turn Away, Recoil, Block, by :mod:`.pose`; Block must come last because it places the hands
+relative to the pose the other rules produced.
+
+Every function here is vectorised over a leading batch axis ``K`` (the balance optimiser evaluates
+several sets of control terms at once) and works in world coordinates: Z up, ``facing`` and ``left``
+horizontal unit vectors of the character's frame (Section III-B: X facing, Z up).
+
+Control terms.  The paper sets the lean control to ``speed / (maxSpeed - minSpeed)`` and the size
+controls to ``size / (maxSize - minSize)``; the first exceeds 1 everywhere inside its own 23-30 m/s
+range (26 / 7 = 3.7) and would push every joint past Table I.  We use normalised, clamped terms:
+``lean = clip(speed / max_speed, 0, 1)`` (30 m/s gives the full Table I lean, 23 m/s 77% of it,
+slower throws proportionally less) and ``turn = recoil = clip(size, 0, 1)`` with the size already a
+0..1 quantity; reach and swivel go from far / out (small threats) to near / in (large threats).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+# Table I of the paper: maximum rotation values in degrees about the character-frame axes
+# (X facing, Y left, Z up).
+TABLE_I: dict[str, tuple[float, float, float]] = {
+    "neck": (50.0, 50.0, 65.0),
+    "back": (25.0, 25.0, 8.0),
+    "waist": (10.0, 10.0, 12.0),
+    "pelvis": (15.0, 15.0, 20.0),  # the paper's "root"
+    "clavicle": (35.0, 25.0, 0.0),
+    "shoulder": (30.0, 0.0, 0.0),
+    "elbow": (0.0, 150.0, 0.0),
+}
+
+#: Lean Away's split of the total lean over root, waist and back (Section III-C-1).
+LEAN_SHARE: dict[str, float] = {"pelvis": 0.30, "waist": 0.20, "back": 0.50}
+#: Turn Away's split of what the neck cannot do over back, waist and root (Section III-C-2).
+TURN_SHARE: dict[str, float] = {"back": 0.50, "waist": 0.30, "pelvis": 0.20}
+#: The largest total lean: the sum of the lean joints' Table I maxima (15 + 10 + 25 = 50 degrees),
+#: which the 30/20/50% split reproduces joint by joint.
+MAX_LEAN_DEG: float = sum(TABLE_I[j][0] for j in LEAN_SHARE)
+
+#: The paper's speed slider (Section III-A, a spiked volleyball) in m/s.
+SPEED_RANGE: tuple[float, float] = (23.0, 30.0)
+
+#: Startle (Section III-D): weight of the maximum recoiled pose, and how far the head turns toward the threat.
+STARTLE_RECOIL_WEIGHT: float = 0.2
+STARTLE_HEAD_TOWARD: float = 0.4
+
+#: Block (Section III-C-4): the elbow swivel of the "out" end (small threats), radians from elbow-down.
+SWIVEL_OUT: float = np.radians(75.0)
+#: Block: hands are kept this far (m) in front of the collision point at the "near" end, plus the radius.
+NEAR_CLEARANCE_M: float = 0.12
+#: Block: fraction of the arm's length (shoulder to wrist) used at the "far" end.
+FAR_REACH: float = 0.92
+
+UP = np.array([0.0, 0.0, 1.0])
+
+LEAN_REGION_SIGN: dict[str, float] = {"head": 1.0, "chest": 0.0, "pelvis": -1.0}
+
+
+@dataclass
+class Controls:
+    """The seven rule control terms that the balance optimiser may change (Section IV), each 0..1.
+
+    Arrays of shape (K,) for a batch, or floats.
+    """
+
+    lean: np.ndarray | float
+    turn: np.ndarray | float
+    recoil: np.ndarray | float
+    reach_l: np.ndarray | float
+    reach_r: np.ndarray | float
+    swivel_l: np.ndarray | float
+    swivel_r: np.ndarray | float
+
+    NAMES = ("lean", "turn", "recoil", "reach_l", "reach_r", "swivel_l", "swivel_r")
+
+    def as_array(self) -> np.ndarray:
+        """(K, 7) or (7,) array in :attr:`NAMES` order."""
+        return np.stack([np.asarray(getattr(self, n), float) for n in self.NAMES], axis=-1)
+
+    @classmethod
+    def from_array(cls, a: np.ndarray) -> Controls:
+        a = np.asarray(a, float)
+        return cls(*[a[..., i] for i in range(7)])
+
+    def clipped(self) -> Controls:
+        return Controls(*[np.clip(np.asarray(getattr(self, f.name), float), 0.0, 1.0) for f in fields(self)])
+
+    def as_dict(self) -> dict[str, float]:
+        return {n: float(np.asarray(getattr(self, n)).mean()) for n in self.NAMES}
+
+
+def initial_controls(speed: float, size: float, from_behind: bool = False,
+                     max_speed: float = SPEED_RANGE[1]) -> Controls:
+    """The rules' control terms from the threat's speed (m/s) and size (0..1), Sections III-C and VI.
+
+    Lean from speed; turn and recoil from size; reach (far to near) and swivel (out to in) fall as the
+    size grows, so small threats are blocked at arm's length with the elbows out and large ones close
+    in with the elbows tucked.  A threat from behind makes the character assume a faster, larger threat
+    (Section VI): both terms are scaled by 1.5 before clamping.
+    """
+    lean = float(np.clip(speed / max_speed, 0.0, 1.0))
+    s = float(np.clip(size, 0.0, 1.0))
+    if from_behind:
+        lean = min(1.0, 1.5 * lean)
+        s = min(1.0, 1.5 * s)
+    far = 1.0 - s
+    return Controls(lean=lean, turn=s, recoil=s, reach_l=far, reach_r=far, swivel_l=far, swivel_r=far)
+
+
+def horizontal(v: np.ndarray) -> np.ndarray:
+    """``v`` with its Z component removed (not normalised)."""
+    out = np.array(v, float, copy=True)
+    out[..., 2] = 0.0
+    return out
+
+
+def unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > eps, v / np.maximum(n, eps), 0.0)
+
+
+def lean_away(lean: np.ndarray | float, travel: np.ndarray, region: str = "head",
+              region_blend: float | None = None) -> dict[str, np.ndarray]:
+    """Lean Away (Section III-C-1): bend the spine so the head withdraws along the threat's travel.
+
+    The axis is horizontal and perpendicular to the threat's velocity (``UP x travel``, so the body's
+    up vector tilts toward the direction the threat travels, away from it); the total lean
+    ``lean * 50 deg`` is split 30/20/50% over pelvis, waist and back, each within Table I.  For impacts
+    to the trunk (Section VI) the lean is negated for the pelvis and blended for the chest, so the
+    target withdraws while the rest of the body counterbalances.
+
+    Returns joint -> (K, 3) world rotation vectors.
+    """
+    lean = np.atleast_1d(np.asarray(lean, float))
+    sign = LEAN_REGION_SIGN.get(region, 1.0) if region_blend is None else float(region_blend)
+    axis = unit(np.cross(UP, horizontal(travel)))
+    total = np.radians(MAX_LEAN_DEG) * np.clip(lean, 0.0, 1.0) * sign
+    out = {}
+    for joint, share in LEAN_SHARE.items():
+        limit = np.radians(TABLE_I[joint][0])
+        angle = np.clip(total * share, -limit, limit)
+        out[joint] = angle[:, None] * axis[None, :]
+    return out
+
+
+def turn_angle_needed(head_facing: np.ndarray, travel: np.ndarray, toward_left: np.ndarray) -> np.ndarray:
+    """The signed turn about Z (radians) that would point the back of the head at the threat.
+
+    The head should end up facing along the threat's horizontal travel.  The sign follows the paper:
+    a threat from the character's left turns it right (negative about Z) and vice versa; a threat
+    exactly in front turns it to the side it leans to (``toward_left``: the threat's component along the
+    character's left axis decides; zero turns right).
+    """
+    h = unit(horizontal(head_facing))
+    g = unit(horizontal(travel))
+    sin = np.cross(h, g)[..., 2]
+    cos = np.sum(h * g, axis=-1)
+    phi = np.arctan2(sin, cos)
+    # Near +-180 degrees the sign of arctan2 is noise: decide by the side the threat comes from.
+    from_left = np.sum(-unit(horizontal(travel)) * toward_left, axis=-1)
+    near_pi = np.abs(np.abs(phi) - np.pi) < 1e-3
+    phi = np.where(near_pi, np.where(from_left >= 0.0, -np.pi, np.pi), phi)
+    return phi
+
+
+def turn_away(turn: np.ndarray | float, phi: np.ndarray | float) -> dict[str, np.ndarray]:
+    """Turn Away (Section III-C-2): rotate about the spine to show the threat the back of the head.
+
+    The neck takes the needed angle ``phi`` up to its Table I Z maximum (65 deg); what remains is split
+    50/30/20% over back, waist and pelvis, each up to its own maximum; every angle is then scaled by
+    the turn control (larger threats turn more).  Returns joint -> (K, 3) world rotation vectors
+    about Z.
+    """
+    turn = np.clip(np.atleast_1d(np.asarray(turn, float)), 0.0, 1.0)
+    phi = np.broadcast_to(np.atleast_1d(np.asarray(phi, float)), turn.shape)
+    mag, sign = np.abs(phi), np.sign(phi)
+    neck = np.minimum(mag, np.radians(TABLE_I["neck"][2]))
+    rest = mag - neck
+    out = {"neck": (sign * neck * turn)[:, None] * UP}
+    for joint, share in TURN_SHARE.items():
+        a = np.minimum(share * rest, np.radians(TABLE_I[joint][2]))
+        out[joint] = (sign * a * turn)[:, None] * UP
+    return out
+
+
+def recoil(recoil_c: np.ndarray | float, torso_facing: np.ndarray) -> dict[str, np.ndarray]:
+    """Recoil (Section III-C-3): bury the head in the shoulders by raising both clavicles.
+
+    Each clavicle rotates about the torso's facing axis (Table I clavicle X, 35 deg at full recoil),
+    the left one positively, the right one negatively, so both shoulders rise.  The arm retraction the
+    paper also describes is carried by Block's near reach and inward swivel for large threats.
+    ``torso_facing`` is (K, 3) or (3,).  Returns joint -> (K, 3) world rotation vectors.
+    """
+    c = np.clip(np.atleast_1d(np.asarray(recoil_c, float)), 0.0, 1.0)
+    f = unit(np.broadcast_to(torso_facing, c.shape + (3,)))
+    a = np.radians(TABLE_I["clavicle"][0]) * c
+    return {"clavicle_l": a[:, None] * f, "clavicle_r": -a[:, None] * f}
+
+
+@dataclass
+class BlockTargets:
+    """Where Block puts the wrists, and the elbow swivel of each arm (Section III-C-4)."""
+
+    wrist: dict[str, np.ndarray]   # side -> (K, 3) world target
+    swivel: dict[str, np.ndarray]  # side -> (K,) radians, 0 = elbow down (in), + = out
+    active: dict[str, bool]        # side -> does this arm block
+
+
+def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision: np.ndarray,
+          travel: np.ndarray, radius: float, shoulders: dict[str, np.ndarray],
+          arm_lengths: dict[str, float], left: np.ndarray, metres_per_unit: float,
+          from_behind: bool = False, head: np.ndarray | None = None,
+          active: dict[str, bool] | None = None) -> BlockTargets:
+    """Block (Section III-C-4): hands on the threat's approach line, between the threat and the body.
+
+    The approach line runs from the collision point back toward the threat (``-travel``).  The
+    wrists sit at distance ``D`` from the collision point along it, side by side across the threat
+    (each ``min(radius / 2, 6 cm)`` off the line), with ``D`` from near (``radius + 12 cm``, just in
+    front of the target) to far (the farthest point of the line that arm reaches at 92% of its
+    length).  An arm blocks when it can reach the near point; for a threat from the side the far arm
+    cannot, and keeps its pose.  For a threat from behind (Section VI) the hands go to a roughly
+    protective place behind the head instead and the reach is not controlled.
+
+    ``shoulders`` and ``head`` are (K, 3) (the pose after the other rules); ``reach`` and ``swivel``
+    map side -> (K,) control terms in 0..1.  ``active`` fixes which arms block (the balance search
+    keeps the rule pose's choice so that the objective stays smooth).
+    """
+    u = -unit(np.asarray(travel, float))          # from the collision point toward the threat
+    side_axis = np.cross(u, UP)
+    if np.linalg.norm(side_axis) < 1e-6:
+        side_axis = np.asarray(left, float)
+    side_axis = unit(side_axis)
+    if np.dot(side_axis, left) < 0:
+        side_axis = -side_axis                     # +side_axis points to the character's left
+    offset = min(0.5 * radius, 0.06 / metres_per_unit)
+    near = radius + NEAR_CLEARANCE_M / metres_per_unit
+    collision = np.asarray(collision, float)
+    targets, swivels, act = {}, {}, {}
+    for side, sgn in (("l", 1.0), ("r", -1.0)):
+        s = np.atleast_2d(np.asarray(shoulders[side], float))
+        k = len(s)
+        c_reach = np.broadcast_to(np.clip(np.asarray(reach[side], float), 0.0, 1.0), (k,))
+        line0 = collision + sgn * offset * side_axis
+        if from_behind and head is not None:
+            h = np.atleast_2d(np.asarray(head, float))
+            targets[side] = h + 0.6 * (collision[None] - h) + sgn * offset * side_axis
+            act[side] = True if active is None else active[side]
+        else:
+            far = _far_point(s, line0, u, FAR_REACH * arm_lengths[side])
+            ok = bool(np.isfinite(far[0]) and far[0] >= near) if active is None else active[side]
+            act[side] = ok
+            far = np.where(np.isfinite(far), np.maximum(far, near), near)
+            dist = near + c_reach * (far - near)
+            targets[side] = line0[None, :] + dist[:, None] * u[None, :]
+        c_sw = np.broadcast_to(np.clip(np.asarray(swivel[side], float), 0.0, 1.0), (k,))
+        swivels[side] = SWIVEL_OUT * c_sw
+    return BlockTargets(wrist=targets, swivel=swivels, active=act)
+
+
+def _far_point(shoulder: np.ndarray, p0: np.ndarray, u: np.ndarray, length: float) -> np.ndarray:
+    """(K,) largest ``t`` with ``|p0 + t u - shoulder| <= length`` (NaN where the line is out of reach)."""
+    w = p0[None, :] - shoulder
+    b = w @ u
+    c = np.sum(w * w, axis=1) - length * length
+    disc = b * b - c
+    return np.where(disc >= 0, -b + np.sqrt(np.maximum(disc, 0.0)), np.nan)
+
+
+def startle_head_turn(phi_toward: np.ndarray | float) -> dict[str, np.ndarray]:
+    """Startle's head turn (Section III-D): 40% of the way toward the threat, about Z, on the neck."""
+    phi = np.atleast_1d(np.asarray(phi_toward, float))
+    return {"neck": (STARTLE_HEAD_TOWARD * phi)[:, None] * UP}
+
+
+def max_recoil(torso_facing: np.ndarray, left: np.ndarray) -> dict[str, np.ndarray]:
+    """The maximum recoiled pose of the startle (Section III-D), as world rotation vectors.
+
+    Clavicles fully raised (Table I clavicle X), upper arms pulled in toward the body by the shoulder's
+    X maximum (30 deg about the facing axis), elbows flexed by the elbow's Y maximum (150 deg); the
+    elbow flexion is applied about each forearm's own hinge axis by :mod:`.pose`, so only its angle is
+    returned here under ``"elbow_flex"``.
+    """
+    f = unit(np.atleast_2d(torso_facing))
+    a_cl = np.radians(TABLE_I["clavicle"][0])
+    a_sh = np.radians(TABLE_I["shoulder"][0])
+    return {
+        "clavicle_l": a_cl * f, "clavicle_r": -a_cl * f,
+        # Adduction: the left arm rotates about -facing to come down/in, the right about +facing.
+        "shoulder_l": -a_sh * f, "shoulder_r": a_sh * f,
+        "elbow_flex": np.array([np.radians(TABLE_I["elbow"][1])]),
+    }
