@@ -85,15 +85,22 @@ def role_map_for(obj: bpy.types.Object, auto: bool = True) -> RoleMap:
     return role_map
 
 
-def rig_model(obj: bpy.types.Object, auto: bool = True) -> RigModel:
-    """The pure rig model of an armature: skeleton, role map, metres per unit and mass (Section III-B)."""
+def rig_model(obj: bpy.types.Object, auto: bool = True, reference: np.ndarray | None = None) -> RigModel:
+    """The pure rig model of an armature: skeleton, role map, metres per unit and mass (Section III-B).
+
+    ``reference``: (F, B, 4, 4) world matrices of some frames of the motion, used to place the feet
+    when the rest pose is not a standing pose (Reallusion CC_Base rigs point every bone up at rest).
+    """
     require_armature(obj)
     role_map = role_map_for(obj, auto=auto)
     skel = skeleton_from_armature(obj)
     props = getattr(obj, "anticipation_rig", None)
     height = props.character_height if props is not None else 1.75
     mass = props.total_mass if props is not None else 70.0
-    return RigModel.build(skel, role_map, character_height=height, total_mass=mass)
+    try:
+        return RigModel.build(skel, role_map, character_height=height, total_mass=mass, reference=reference)
+    except ValueError as exc:
+        raise RigError(f"armature {obj.name!r}: {exc}") from None
 
 
 @dataclass
@@ -115,7 +122,8 @@ def scene_fps(scene: bpy.types.Scene) -> float:
     return scene.render.fps / scene.render.fps_base
 
 
-def read_action(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | None = None) -> ActionData:
+def read_action(obj: bpy.types.Object, scene: bpy.types.Scene,
+                frames: np.ndarray | None = None) -> ActionData:
     """Read the armature's active action on ``frames`` (default: every integer frame of its range)."""
     action = active_action(obj)
     pose, missing = read_pose_channels(obj, action, frames)
@@ -123,9 +131,20 @@ def read_action(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarra
 
 
 def missing_channels_warning(missing: dict[str, list[str]], role_map: RoleMap) -> str | None:
-    """A one-line warning when mapped bones have no keys (their current pose is used, as Blender does)."""
+    """A one-line warning when mapped bones have no rotation keys, or the root no location keys.
+
+    Their current pose is used, as Blender does.  Unkeyed scale, and unkeyed location of bones below the
+    root, are normal (a BVH import keys neither) and are not reported.
+    """
     mapped = {b for bones in role_map.values() for b in bones}
-    hit = {b: ch for b, ch in missing.items() if b in mapped and ch}
+    root = role_map.get("pelvis", [None])[0]
+    hit = {}
+    for b, ch in missing.items():
+        if b not in mapped:
+            continue
+        keep = [c for c in ch if c.startswith("rotation") or (b == root and c == "location")]
+        if keep:
+            hit[b] = keep
     if not hit:
         return None
     parts = [f"{b} ({', '.join(ch)})" for b, ch in sorted(hit.items())]

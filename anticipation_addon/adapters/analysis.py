@@ -1,0 +1,134 @@
+"""Rig analysis of an armature's motion: role map, scale, COM, planted feet and support margins.
+
+What ``python -m anticipation_addon rig`` prints and ``make demo`` shows (Sections III-B and IV).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from ..core.fk import world_matrices
+from ..core.rig import RigModel, Support
+from ..core.roles import LABELS, ROLES
+from .rig import (
+    ActionData,
+    RigError,
+    missing_channels_warning,
+    read_action,
+    require_armature,
+    rig_model,
+    role_map_for,
+)
+
+
+@dataclass
+class Analysis:
+    """An armature's motion read and measured: what every later stage starts from."""
+
+    obj: bpy.types.Object
+    model: RigModel
+    data: ActionData
+    world: np.ndarray      # (F, B, 4, 4)
+    support: Support
+    warnings: list[str]
+
+    @property
+    def fps(self) -> float:
+        return self.data.fps
+
+
+def analyse(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | None = None) -> Analysis:
+    """Map, read and measure ``obj``'s active action (every frame by default).  RigError on bad input."""
+    require_armature(obj)
+    role_map_for(obj)  # fails early with the missing roles
+    data = read_action(obj, scene, frames)
+    if len(data.frames) == 0:
+        raise RigError(f"the action {data.action.name!r} of {obj.name!r} has no frames")
+    from .armature import skeleton_from_armature
+
+    skel = skeleton_from_armature(obj)
+    world = world_matrices(skel, data.pose)
+    step = max(1, len(world) // 60)
+    model = rig_model(obj, reference=world[::step])
+    support = model.support(world, data.fps)
+    warnings = []
+    w = missing_channels_warning(data.missing, model.role_map)
+    if w:
+        warnings.append(w)
+    return Analysis(obj=obj, model=model, data=data, world=world, support=support, warnings=warnings)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, end) index pairs (end exclusive) of the True runs of ``mask``."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    d = np.flatnonzero(np.diff(m.astype(int)))
+    return list(zip(d[::2].tolist(), d[1::2].tolist(), strict=True))
+
+
+def analyze(obj: bpy.types.Object, scene: bpy.types.Scene) -> dict:
+    """A JSON-ready report of :func:`analyse`: roles, scale, COM margin statistics, planted feet."""
+    a = analyse(obj, scene)
+    model, sup, frames = a.model, a.support, a.data.frames
+    margin = sup.margin_m
+    ok = np.isfinite(margin)
+    com_m = (sup.com - np.array([0.0, 0.0, sup.ground])) * model.metres_per_unit  # heights above the floor
+    planted = {}
+    for s, mask in sup.planted.items():
+        runs = _runs(mask)
+        planted[s] = {
+            "fraction": float(np.mean(mask)),
+            "phases": [[float(frames[i]), float(frames[j - 1])] for i, j in runs],
+        }
+    both = sup.planted["l"] & sup.planted["r"]
+    return {
+        "armature": obj.name,
+        "action": a.data.action.name,
+        "fps": a.fps,
+        "frames": [float(frames[0]), float(frames[-1])],
+        "roles": {r: model.role_map[r] for r in ROLES if r in model.role_map},
+        "metres_per_unit": model.metres_per_unit,
+        "character_height_m": model.height_m,
+        "total_mass_kg": model.total_mass,
+        "ground_m": sup.ground * model.metres_per_unit,
+        "com_height_m": {"min": float(com_m[:, 2].min()), "mean": float(com_m[:, 2].mean()),
+                         "max": float(com_m[:, 2].max())},
+        "support_margin_m": {
+            "min": float(np.min(margin[ok])) if ok.any() else None,
+            "median": float(np.median(margin[ok])) if ok.any() else None,
+            "max": float(np.max(margin[ok])) if ok.any() else None,
+            "inside_fraction": float(np.mean(margin[ok] > 0)) if ok.any() else 0.0,
+            "frames_without_support": int(np.sum(~ok)),
+        },
+        "planted": planted,
+        "double_support_fraction": float(np.mean(both)),
+        "warnings": a.warnings,
+    }
+
+
+def format_report(report: dict) -> str:
+    """The human-readable form of :func:`analyze`'s report."""
+    lines = [f"armature {report['armature']!r}, action {report['action']!r}, "
+             f"frames {report['frames'][0]:g}-{report['frames'][1]:g} at {report['fps']:.6g} fps",
+             "role map:"]
+    for role, bones in report["roles"].items():
+        extra = f"  (+ {', '.join(bones[1:])})" if len(bones) > 1 else ""
+        lines.append(f"  {LABELS[role]:<11} {bones[0]}{extra}")
+    lines.append(f"scale: 1 unit = {report['metres_per_unit']:.6g} m (character height "
+                 f"{report['character_height_m']:.3g} m), mass {report['total_mass_kg']:g} kg")
+    c, m = report["com_height_m"], report["support_margin_m"]
+    lines.append(f"COM height above the floor: min {c['min']:.3f} m, mean {c['mean']:.3f} m, "
+                 f"max {c['max']:.3f} m")
+    if m["min"] is not None:
+        lines.append(f"COM support margin: min {m['min'] * 100:+.1f} cm, median {m['median'] * 100:+.1f} cm, "
+                     f"max {m['max'] * 100:+.1f} cm; inside on {m['inside_fraction'] * 100:.0f}% of the "
+                     f"supported frames; {m['frames_without_support']} frames with no foot planted")
+    for s, name in (("l", "left"), ("r", "right")):
+        p = report["planted"][s]
+        phases = ", ".join(f"{a:g}-{b:g}" for a, b in p["phases"][:8])
+        more = f" (+{len(p['phases']) - 8} more)" if len(p["phases"]) > 8 else ""
+        lines.append(f"{name} foot planted {p['fraction'] * 100:.0f}% of frames: {phases}{more}")
+    lines.append(f"both feet planted on {report['double_support_fraction'] * 100:.0f}% of frames")
+    return "\n".join(lines)
