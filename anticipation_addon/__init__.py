@@ -13,6 +13,7 @@ from __future__ import annotations
 import bpy
 
 from . import operators, overlay, panels, properties
+from .adapters import hooks
 
 #: Every class the add-on registers, in registration order (property groups first).
 CLASSES: tuple[type, ...] = properties.CLASSES + operators.CLASSES + panels.CLASSES
@@ -33,6 +34,7 @@ def register() -> None:
         bpy.utils.register_class(cls)
     properties.register_properties()
     overlay.register()  # the threat path draw handler; a no-op in background mode
+    hooks.install()  # the threat layer reads facing, floor and scale from the mapped rig
     if hasattr(bpy.utils, "register_cli_command"):
         _CLI_HANDLE = bpy.utils.register_cli_command("anticipation", _cli_execute)
 
@@ -42,6 +44,7 @@ def unregister() -> None:
     if _CLI_HANDLE is not None:
         bpy.utils.unregister_cli_command(_CLI_HANDLE)
         _CLI_HANDLE = None
+    hooks.uninstall()
     overlay.unregister()
     properties.unregister_properties()
     for cls in reversed(CLASSES):

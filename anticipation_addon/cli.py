@@ -86,7 +86,8 @@ def cmd_rig(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="anticipation", description="Anticipation: characters that see a hit coming.")
+    p = argparse.ArgumentParser(prog="anticipation",
+                                description="Anticipation: characters that see a hit coming.")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("rig", help="map an armature and report its COM, support polygon and planted feet")
     r.add_argument("blend", help="the .blend file to read")

@@ -132,3 +132,51 @@ def format_report(report: dict) -> str:
         lines.append(f"{name} foot planted {p['fraction'] * 100:.0f}% of frames: {phases}{more}")
     lines.append(f"both feet planted on {report['double_support_fraction'] * 100:.0f}% of frames")
     return "\n".join(lines)
+
+
+_CACHE: dict[tuple, Analysis] = {}
+
+
+def _signature(obj: bpy.types.Object, scene: bpy.types.Scene) -> tuple:
+    """A cheap fingerprint of what :func:`analyse` reads: the object, its action, its keys and rig settings.
+
+    Keys are summarised by each F-Curve's key count and first/last key; an edit that changes only an
+    inner key's value is not seen (call :func:`clear_cache` after such edits).
+    """
+    from .action_io import action_fcurves
+
+    ad = obj.animation_data
+    action = ad.action if ad else None
+    keys: tuple = ()
+    if action is not None:
+        parts = []
+        for fc in action_fcurves(action, obj):
+            kp = fc.keyframe_points
+            n = len(kp)
+            ends = (tuple(kp[0].co), tuple(kp[-1].co)) if n else ()
+            parts.append((fc.data_path, fc.array_index, n, ends))
+        keys = tuple(parts)
+    props = getattr(obj, "anticipation_rig", None)
+    rig = ()
+    if props is not None:
+        rig = (props.character_height, props.total_mass, props.mapped,
+               tuple((r.role, r.bone, r.extra) for r in props.roles))
+    matrix = tuple(np.array(obj.matrix_world, float).ravel().round(9))
+    return (obj.as_pointer(), obj.name, action.as_pointer() if action else 0, keys, rig, matrix,
+            scene.render.fps, scene.render.fps_base)
+
+
+def cached_analysis(obj: bpy.types.Object, scene: bpy.types.Scene) -> Analysis:
+    """:func:`analyse` of ``obj``, reused while its action, rig settings and transform are unchanged."""
+    key = _signature(obj, scene)
+    hit = _CACHE.get(key)
+    if hit is None:
+        if len(_CACHE) > 8:
+            _CACHE.clear()
+        hit = _CACHE[key] = analyse(obj, scene)
+    return hit
+
+
+def clear_cache() -> None:
+    """Forget every cached analysis."""
+    _CACHE.clear()

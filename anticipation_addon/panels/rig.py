@@ -16,7 +16,8 @@ class ANTICIPATION_UL_roles(bpy.types.UIList):
         obj = context.active_object
         row = layout.row(align=True)
         label = LABELS.get(item.role, item.role) + ("" if item.role in REQUIRED else " (opt.)")
-        row.label(text=label, icon="BONE_DATA" if item.bone else "ERROR" if item.role in REQUIRED else "BLANK1")
+        icon = "BONE_DATA" if item.bone else "ERROR" if item.role in REQUIRED else "BLANK1"
+        row.label(text=label, icon=icon)
         row.prop_search(item, "bone", obj.data, "bones", text="")
 
 
