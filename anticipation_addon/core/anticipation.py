@@ -247,11 +247,12 @@ def rule_steps(rig: PointRig, setup: ThreatSetup, c: Controls, k: int
         if r is not None:
             steps.append((r, turn[joint]))
     # Recoil about the torso's facing after lean and turn (the back's accumulated rotation).
-    torso = np.broadcast_to(np.eye(3), (k, 3, 3))
-    for joint in ("pelvis", "waist", "back"):
-        torso = rotvec_matrices(lean[joint]) @ torso
-    for joint in ("pelvis", "waist", "back"):
-        torso = rotvec_matrices(turn[joint]) @ torso
+    spine = ("pelvis", "waist", "back")
+    rvs = np.concatenate([lean[j] for j in spine] + [turn[j] for j in spine])
+    mats = rotvec_matrices(rvs).reshape(6, k, 3, 3)
+    torso = mats[0]
+    for m in mats[1:]:
+        torso = m @ torso
     facing = torso @ setup.facing
     for joint, rv in rules.recoil(np.broadcast_to(c.recoil, (k,)), facing).items():
         r = _present(rig, joint)

@@ -28,6 +28,7 @@ from .fk import channels_from_pose_matrices
 from .ik import DEFAULT_POLE, two_bone_ik
 from .roles import RoleMap
 from .skeleton import PoseChannels, Skeleton
+from .vec import cross3
 
 #: Torso joints in the order the rules apply them (root first: each rotation acts on the last one's result).
 TORSO_ORDER: tuple[str, ...] = ("pelvis", "waist", "back", "neck", "head", "clavicle_l", "clavicle_r")
@@ -62,7 +63,7 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ok = (na[:, 0] > 1e-12) & (nb[:, 0] > 1e-12)
     a = np.where(ok[:, None], a / np.maximum(na, 1e-300), [1.0, 0.0, 0.0])
     b = np.where(ok[:, None], b / np.maximum(nb, 1e-300), [1.0, 0.0, 0.0])
-    v = np.cross(a, b)
+    v = cross3(a, b)
     c = np.sum(a * b, axis=1)
     opposite = c < -1.0 + 1e-9
     vx = np.zeros((len(a), 3, 3))
@@ -70,9 +71,9 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     vx[:, 1, 0], vx[:, 2, 0], vx[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
     out = np.eye(3) + vx + (vx @ vx) / np.where(opposite, 1.0, 1.0 + c)[:, None, None]
     if opposite.any():
-        alt = np.cross(a[opposite], [0.0, 0.0, 1.0])
+        alt = cross3(a[opposite], [0.0, 0.0, 1.0])
         bad = np.linalg.norm(alt, axis=1) < 1e-6
-        alt[bad] = np.cross(a[opposite][bad], [0.0, 1.0, 0.0])
+        alt[bad] = cross3(a[opposite][bad], [0.0, 1.0, 0.0])
         alt /= np.linalg.norm(alt, axis=1, keepdims=True)
         out[opposite] = rotvec_matrices(alt * np.pi)
     return out
@@ -119,31 +120,55 @@ class PointRig:
                  attached: dict[str, tuple[int, np.ndarray]]) -> None:
         self.skel = skel
         self.role_map = role_map
-        self.world = np.asarray(world, float)
+        world = np.asarray(world, float)
+        #: (F, B, 4, 4) the frames this rig stands for (F = 1 for a single pose); ``world`` is the first.
+        self.worlds = world[None] if world.ndim == 3 else world
+        self.world = self.worlds[0]
         chain = sorted({skel.index(b) for bones in role_map.values() for b in bones})
         with_anc = set(chain)
         for b in chain:
             with_anc.update(skel.ancestors(b))
-        self.bones = sorted(with_anc)  # parents before children (skeleton order)
-        names, owners, pos = [], [], []
-        for b in self.bones:
-            names.append(f"head:{skel.names[b]}")
-            owners.append(int(skel.parents[b]))
-            pos.append(self.world[b, :3, 3])
-        for name, (owner, p) in attached.items():
-            names.append(name)
-            owners.append(int(owner))
-            pos.append(np.asarray(p, float))
-        self.names = names
-        self.index = {n: i for i, n in enumerate(names)}
-        self.owner = np.array(owners, int)
-        self.positions = np.array(pos, float)
-        # moved[b] = mask of points carried by bone b or one of its descendants; sub[b] = their slots.
+        # Bones in depth-first pre-order, so that every subtree is a contiguous run of bones; points are
+        # grouped by the bone that carries them in the same order, so that everything a rotation moves
+        # is one slice (fast views instead of gathers).
+        kids: dict[int, list[int]] = {b: [] for b in with_anc}
+        roots = []
+        for b in sorted(with_anc):
+            p = int(skel.parents[b])
+            (kids[p] if p in with_anc else roots).append(b)
+        order: list[int] = []
+        stack = list(reversed(roots))
+        while stack:
+            b = stack.pop()
+            order.append(b)
+            stack.extend(reversed(kids[b]))
+        self.bones = order
         self.slot = {b: i for i, b in enumerate(self.bones)}
+        entries = []  # (owner rank, name, owner, position)
+        for b in self.bones:
+            owner = int(skel.parents[b]) if int(skel.parents[b]) in self.slot else -1
+            entries.append((owner, f"head:{skel.names[b]}", self.worlds[:, b, :3, 3]))
+        nf = len(self.worlds)
+        for name, (owner, p) in attached.items():
+            entries.append((int(owner), name, np.broadcast_to(np.asarray(p, float), (nf, 3))))
+        rank = {-1: -1, **self.slot}
+        entries.sort(key=lambda e: rank[e[0]])  # stable: heads before attached points of the same owner
+        self.names = [e[1] for e in entries]
+        self.index = {n: i for i, n in enumerate(self.names)}
+        self.owner = np.array([e[0] for e in entries], int)
+        #: (F, N, 3) the points on every frame; :attr:`positions` (N, 3) on the first.
+        self.frame_positions = np.stack([e[2] for e in entries], axis=1)
+        self.positions = self.frame_positions[0]
         self._desc = {b: self._descendants(b) for b in self.bones}
-        self.moved = {b: np.flatnonzero(np.isin(self.owner, list(self._desc[b]))) for b in self.bones}
-        self.sub = {b: np.array(sorted(self.slot[d] for d in self._desc[b] if d in self.slot), int)
-                    for b in self.bones}
+        owner_rank = np.array([rank[o] for o in self.owner])
+        self.moved: dict[int, slice] = {}
+        self.sub: dict[int, slice] = {}
+        for b in self.bones:
+            last = max(self.slot[d] for d in self._desc[b])
+            first = self.slot[b]
+            self.sub[b] = slice(first, last + 1)
+            inside = np.flatnonzero((owner_rank >= first) & (owner_rank <= last))
+            self.moved[b] = slice(int(inside[0]), int(inside[-1]) + 1) if len(inside) else slice(0, 0)
         # Rotation joints: role -> [(bone, fraction)] with extra bones sharing in proportion to length.
         lengths = skel.lengths
         self.joints: dict[str, list[tuple[int, float]]] = {}
@@ -157,15 +182,18 @@ class PointRig:
         self.arm_lengths = {s: self._lengths(self.arm[s]) for s in SIDES}
         self.leg_lengths = {s: self._lengths(self.leg[s]) for s in SIDES}
         # Points the fixed feet carry: the ankle's head and everything the ankle bone carries.
-        self.foot_mask = {s: np.union1d(self.moved[self.leg[s][2]], [self.head_point(self.leg[s][2])])
-                          for s in SIDES}
+        self.foot_mask = {s: np.union1d(np.arange(len(self.names))[self.moved[self.leg[s][2]]],
+                                        [self.head_point(self.leg[s][2])]) for s in SIDES}
 
     # ----------------------------------------------------------------------------------------------
     def _descendants(self, b: int) -> set[int]:
+        """``b`` and its descendants among the rig's bones."""
         out = {b}
-        for j in range(b + 1, len(self.skel)):
+        for j in self.bones[self.slot[b] + 1:]:
             if int(self.skel.parents[j]) in out:
                 out.add(j)
+            else:
+                break
         return out
 
     def _chain(self, roles: tuple[str, str, str]) -> tuple[int, int, int]:
@@ -212,7 +240,11 @@ class PointRig:
                 moves rigidly with its ankle.
             elbow_flex: side -> (K,) extra elbow flexion (radians) about the elbow's hinge axis (startle).
         """
-        pts = np.broadcast_to(self.positions, (k,) + self.positions.shape).copy()
+        base = self.frame_positions
+        if len(base) not in (1, k):
+            raise ValueError(f"a rig of {len(base)} frames evaluates {len(base)} candidates, not {k}")
+        base = np.broadcast_to(base, (k,) + base.shape[1:])
+        pts = base.copy()
         deltas = np.broadcast_to(np.eye(3), (k, len(self.bones), 3, 3)).copy()
         reached: dict[str, np.ndarray] = {}
         if pelvis_offset is not None:
@@ -230,9 +262,9 @@ class PointRig:
             for side, ang in elbow_flex.items():
                 sh, el, wr = self.arm[side]
                 s, e, w = (pts[:, self.head_point(i)] for i in (sh, el, wr))
-                axis = np.cross(e - s, w - e)
+                axis = cross3(e - s, w - e)
                 nrm = np.linalg.norm(axis, axis=1, keepdims=True)
-                fallback = np.cross(e - s, [0.0, 0.0, 1.0])
+                fallback = cross3(e - s, [0.0, 0.0, 1.0])
                 axis = np.where(nrm > 1e-9, axis / np.maximum(nrm, 1e-300), fallback)
                 axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
                 c = e.copy()
@@ -247,12 +279,12 @@ class PointRig:
                            None if swivels is None else swivels.get(side)))
         if fix_feet or ankle_targets:
             for side in SIDES:
-                target = self.positions[self.head_point(self.leg[side][2])]
+                target = base[:, self.head_point(self.leg[side][2])]
                 if ankle_targets and side in ankle_targets:
                     target = ankle_targets[side]
                 chains.append(("leg_" + side, self.leg[side], np.broadcast_to(target, (k, 3)), None, None))
         if chains:
-            self._solve_chains(pts, deltas, reached, chains)
+            self._solve_chains(pts, deltas, reached, chains, base)
         return PoseState(points=pts, deltas=deltas, reached=reached)
 
     def _turn(self, pts: np.ndarray, deltas: np.ndarray, bone: int, rot: np.ndarray,
@@ -260,12 +292,12 @@ class PointRig:
         """Turn what bone ``bone`` carries by ``rot`` about ``centre_old``, then move it to ``centre_new``."""
         m = self.moved[bone]
         local = pts[:, m] - centre_old[:, None, :]
-        pts[:, m] = np.einsum("kij,knj->kni", rot, local) + centre_new[:, None, :]
+        pts[:, m] = local @ rot.transpose(0, 2, 1) + centre_new[:, None, :]
         sub = self.sub[bone]
         deltas[:, sub] = rot[:, None] @ deltas[:, sub]
 
     def _solve_chains(self, pts: np.ndarray, deltas: np.ndarray, reached: dict[str, np.ndarray],
-                      chains: list) -> None:
+                      chains: list, base: np.ndarray) -> None:
         """Re-solve arm and leg chains by two-bone IK in one batch (Sections III-C-4, IV, V-A).
 
         Arms: elbow swivel from ``pole`` (default elbow down), positive outward on both sides; the hand
@@ -281,7 +313,7 @@ class PointRig:
                 p = np.broadcast_to(DEFAULT_POLE if pole is None else pole, (k, 3))
                 # "Outward" must mean away from the body on both sides: flip the sign where needed.
                 centre = pts[:, self.role_point("back")] if "back" in self.role_map else pts[:, 0]
-                outward = np.cross(target - r, p)
+                outward = cross3(target - r, p)
                 sign = np.where(np.sum(outward * (r - centre), axis=1) >= 0, 1.0, -1.0)
                 sw.append(sign * (0.0 if swivel is None else np.broadcast_to(swivel, (k,))))
             else:
@@ -312,8 +344,8 @@ class PointRig:
                 # The foot keeps its origination orientation and sits at its (reached) ankle position.
                 mask = self.foot_mask[key[-1]]
                 deltas[:, self.sub[b2]] = np.eye(3)
-                a0 = self.positions[self.head_point(b2)]
-                pts[:, mask] = self.positions[mask][None] + (end[rows] - a0)[:, None, :]
+                a0 = base[:, self.head_point(b2)]
+                pts[:, mask] = base[:, mask] + (end[rows] - a0)[:, None, :]
 
     def points_dict(self, state: PoseState, i: int | None = None) -> dict[str, np.ndarray]:
         """Role joint positions and attached points of ``state`` as a dict (K, 3) (or (3,) for ``i``)."""
@@ -327,30 +359,38 @@ class PointRig:
             out = {k: v[i] for k, v in out.items()}
         return out
 
-    def to_channels(self, state: PoseState, channels: PoseChannels, i: int = 0) -> PoseChannels:
-        """Local channels (one frame) of candidate ``i``, ready to key (inverse FK of the moved bones).
+    def to_channels(self, state: PoseState, channels: PoseChannels, i: int | None = 0) -> PoseChannels:
+        """Local channels of candidate ``i`` (or of every candidate, ``i=None``), ready to key.
 
-        Bones in the point set get their new world orientation (their delta times their old one) and
-        their new head, and :func:`.fk.channels_from_pose_matrices` turns that into channels; every other
-        bone (fingers, twist and face bones) keeps its channels from ``channels`` (the frame's own, F = 1)
-        and so follows its parent.  With a non-uniformly scaled armature object the world deltas are taken
-        to armature space and orthonormalised (the nearest rotation).
+        Inverse FK of the moved bones: bones in the point set get their new world orientation (their
+        delta times their old one) and their new head, and :func:`.fk.channels_from_pose_matrices` turns
+        that into channels; every other bone (fingers, twist and face bones) keeps its channels from
+        ``channels`` (the frame's own: one frame, or one per candidate for a multi-frame rig) and so
+        follows its parent.  With a non-uniformly scaled armature object the world deltas are taken to
+        armature space and orthonormalised (the nearest rotation).
         """
         skel = self.skel
         obj = skel.object_matrix
         obj3 = obj[:3, :3]
         obj_inv = np.linalg.inv(obj)
-        arm_deltas = _polar(np.linalg.inv(obj3)[None] @ state.deltas[i] @ obj3[None])
-        mats = np.broadcast_to(np.eye(4), (1, len(skel), 4, 4)).copy()
+        rows = np.arange(len(state.points)) if i is None else np.array([i])
+        f = len(rows)
+        worlds = self.worlds if len(self.worlds) == len(state.points) else self.worlds[[0]]
+        worlds = np.broadcast_to(worlds, (len(state.points),) + worlds.shape[1:])[rows]
+        arm_deltas = _polar(np.linalg.inv(obj3) @ state.deltas[rows] @ obj3)
+        mats = np.broadcast_to(np.eye(4), (f, len(skel), 4, 4)).copy()
         bones = np.array(self.bones, int)
-        old_arm = obj_inv[None] @ self.world[bones]
-        mats[0, bones, :3, :3] = arm_deltas @ old_arm[:, :3, :3]
-        heads = state.points[i, [self.head_point(b) for b in self.bones]]
-        mats[0, bones, :3, 3] = heads @ obj_inv[:3, :3].T + obj_inv[:3, 3]
-        new = channels_from_pose_matrices(skel, mats, channels.frames[:1])
-        out = PoseChannels(channels.frames[:1].copy(), channels.location[:1].copy(),
-                           channels.rotation[:1].copy(), channels.scale[:1].copy())
-        out.location[0, bones] = new.location[0, bones]
-        out.rotation[0, bones] = new.rotation[0, bones]
-        out.scale[0, bones] = new.scale[0, bones]
+        old_arm = obj_inv @ worlds[:, bones]
+        moved = np.broadcast_to(np.eye(4), (f, len(bones), 4, 4)).copy()
+        moved[..., :3, :3] = arm_deltas @ old_arm[..., :3, :3]
+        heads = state.points[rows][:, [self.head_point(b) for b in self.bones]]
+        moved[..., :3, 3] = heads @ obj_inv[:3, :3].T + obj_inv[:3, 3]
+        mats[:, bones] = moved
+        src = np.arange(f) if len(channels) == f else np.zeros(f, int)
+        new = channels_from_pose_matrices(skel, mats, channels.frames[src])
+        out = PoseChannels(channels.frames[src].copy(), channels.location[src].copy(),
+                           channels.rotation[src].copy(), channels.scale[src].copy())
+        out.location[:, bones] = new.location[:, bones]
+        out.rotation[:, bones] = new.rotation[:, bones]
+        out.scale[:, bones] = new.scale[:, bones]
         return out

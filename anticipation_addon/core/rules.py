@@ -23,6 +23,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .vec import cross3, horizontal, unit
+
 # Table I of the paper: maximum rotation values in degrees about the character-frame axes
 # (X facing, Y left, Z up).
 TABLE_I: dict[str, tuple[float, float, float]] = {
@@ -113,18 +115,6 @@ def initial_controls(speed: float, size: float, from_behind: bool = False,
     return Controls(lean=lean, turn=s, recoil=s, reach_l=far, reach_r=far, swivel_l=far, swivel_r=far)
 
 
-def horizontal(v: np.ndarray) -> np.ndarray:
-    """``v`` with its Z component removed (not normalised)."""
-    out = np.array(v, float, copy=True)
-    out[..., 2] = 0.0
-    return out
-
-
-def unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.where(n > eps, v / np.maximum(n, eps), 0.0)
-
-
 def lean_away(lean: np.ndarray | float, travel: np.ndarray, region: str = "head",
               region_blend: float | None = None) -> dict[str, np.ndarray]:
     """Lean Away (Section III-C-1): bend the spine so the head withdraws along the threat's travel.
@@ -139,7 +129,7 @@ def lean_away(lean: np.ndarray | float, travel: np.ndarray, region: str = "head"
     """
     lean = np.atleast_1d(np.asarray(lean, float))
     sign = LEAN_REGION_SIGN.get(region, 1.0) if region_blend is None else float(region_blend)
-    axis = unit(np.cross(UP, horizontal(travel)))
+    axis = unit(cross3(UP, horizontal(travel)))
     total = np.radians(MAX_LEAN_DEG) * np.clip(lean, 0.0, 1.0) * sign
     out = {}
     for joint, share in LEAN_SHARE.items():
@@ -159,7 +149,7 @@ def turn_angle_needed(head_facing: np.ndarray, travel: np.ndarray, toward_left: 
     """
     h = unit(horizontal(head_facing))
     g = unit(horizontal(travel))
-    sin = np.cross(h, g)[..., 2]
+    sin = cross3(h, g)[..., 2]
     cos = np.sum(h * g, axis=-1)
     phi = np.arctan2(sin, cos)
     # Near +-180 degrees the sign of arctan2 is noise: decide by the side the threat comes from.
@@ -232,7 +222,7 @@ def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision
     keeps the rule pose's choice so that the objective stays smooth).
     """
     u = -unit(np.asarray(travel, float))          # from the collision point toward the threat
-    side_axis = np.cross(u, UP)
+    side_axis = cross3(u, UP)
     if np.linalg.norm(side_axis) < 1e-6:
         side_axis = np.asarray(left, float)
     side_axis = unit(side_axis)
