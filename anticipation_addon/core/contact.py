@@ -1,0 +1,273 @@
+"""Ground contact, planted feet and the support polygon (Sections III-B and IV).
+
+Section III-B puts the character "into a stable posture with both feet planted on the ground" and
+notes that with one foot planted "the support polygon is very small"; Section IV balances the
+character by moving its projected centre of mass relative to that polygon (Fig. 5).  This module
+gives each foot a few contact points, decides on each frame which feet are planted, and measures the
+signed margin of the ground-projected COM to the convex hull of the planted feet.
+
+Each foot carries five contact points (:data:`CONTACT_NAMES`) rigidly attached to its bones: heel
+inner/outer and ball inner/outer ride on the ankle bone, the toe tip rides on the toe bone when the rig
+has one.  They are built once from a standing pose (normally the rest pose) by
+:func:`.rig.RigModel.build`.
+
+Everything is in Blender units; thresholds are given in metres and m/s and converted with the rig's
+metres per unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+
+CONTACT_NAMES: tuple[str, ...] = ("heel_in", "heel_out", "ball_in", "ball_out", "toe_tip")
+SIDES: tuple[str, ...] = ("l", "r")
+
+#: A contact point counts as on the ground within this height of the floor (m).  On the seven real clips
+#: the lowest point of a still foot (< 0.2 m/s) is within 3 cm of the estimated floor on half of the
+#: frames and within 5 cm on 90 % of them (the Eyes, JAPAN sneak, which lifts its feet slowly: 7 cm).  A
+#: swing foot skims the floor by 1-2 cm at mid-swing, but then moves at over 1 m/s: the speed test below
+#: tells the two apart.
+HEIGHT_TOL_M = 0.05
+#: ... and is still when slower than this (m/s).  On the real walks a stance foot's points move at under
+#: 0.2 m/s (capture jitter), a landing heel or a foot turning on its ball at up to 0.5 m/s, and a swing
+#: foot that skims the floor at 1-5 m/s.
+SPEED_TOL_M_S = 0.50
+#: Planted/unplanted runs shorter than this (s) are flickers and take the state of their neighbours.
+FLICKER_S = 0.025
+
+
+@dataclass
+class FootGeometry:
+    """Contact points of one foot (Sections III-B, IV), rigidly attached to its bones.
+
+    Attributes:
+        side: ``"l"`` or ``"r"``.
+        names: contact point names, :data:`CONTACT_NAMES` (heel inner/outer, ball inner/outer, toe tip).
+        bones: (K,) skeleton index of the bone each point rides on (the ankle bone, the toe bone for the
+            tip when the rig has one).
+        offsets: (K, 3) each point in its bone's local frame (the frame of the bone's world matrix), so
+            that its world position is ``world[bone] @ (offset, 1)``.
+    """
+
+    side: str
+    names: tuple[str, ...]
+    bones: np.ndarray
+    offsets: np.ndarray
+
+    def world(self, world: np.ndarray) -> np.ndarray:
+        """(F, K, 3) world positions of the contact points from bone world matrices (F, B, 4, 4)."""
+        m = np.asarray(world, float)[:, self.bones]  # (F, K, 4, 4)
+        return np.einsum("fkij,kj->fki", m[..., :3, :3], self.offsets) + m[..., :3, 3]
+
+    @classmethod
+    def from_world_points(cls, side: str, bones: np.ndarray, points: np.ndarray,
+                          pose: np.ndarray) -> FootGeometry:
+        """Attach world points (K, 3) of a pose to bones (K,) whose world matrices are ``pose`` (B, 4, 4)."""
+        bones = np.asarray(bones, int)
+        inv = np.linalg.inv(np.asarray(pose, float)[bones])  # (K, 4, 4)
+        ph = np.concatenate([np.asarray(points, float), np.ones((len(bones), 1))], axis=1)
+        local = np.einsum("kij,kj->ki", inv, ph)[:, :3]
+        return cls(side=side, names=CONTACT_NAMES, bones=bones, offsets=local)
+
+
+def foot_points(world: np.ndarray, skel, feet: dict[str, FootGeometry]) -> dict[str, np.ndarray]:
+    """Side -> (F, K, 3) world contact points of each foot from bone world matrices (F, B, 4, 4)."""
+    world = np.asarray(world, float)
+    if world.ndim == 3:
+        world = world[None]
+    if skel is not None and world.shape[1] != len(skel):
+        raise ValueError(f"world matrices are for {world.shape[1]} bones, the skeleton has {len(skel)}")
+    return {s: g.world(world) for s, g in feet.items()}
+
+
+def sole_heights(foot_pts: dict[str, np.ndarray]) -> np.ndarray:
+    """(F, S) the lowest contact point of each foot on each frame (world Z)."""
+    return np.stack([foot_pts[s][..., 2].min(axis=-1) for s in sorted(foot_pts)], axis=1)
+
+
+def point_speeds(foot_pts: np.ndarray, fps: float) -> np.ndarray:
+    """(F, K) speed (units/s) of each contact point, central differences over about 1/50 s."""
+    p = np.asarray(foot_pts, float)
+    n = len(p)
+    if n < 2:
+        return np.zeros(p.shape[:-1])
+    k = max(1, int(round(0.02 * fps)))
+    idx = np.arange(n)
+    hi, lo = np.minimum(idx + k, n - 1), np.maximum(idx - k, 0)
+    dt = (hi - lo) / float(fps)
+    return np.linalg.norm(p[hi] - p[lo], axis=-1) / dt[:, None]
+
+
+def ground_height(foot_pts: dict[str, np.ndarray], fps: float | None = None,
+                  metres_per_unit: float | None = None, percentile: float = 5.0,
+                  speed_tol_m_s: float = SPEED_TOL_M_S) -> float:
+    """Estimated floor height (world Z, Blender units) under a clip (Section III-B).
+
+    With ``fps`` and ``metres_per_unit`` it is the median height of the lowest contact point of each
+    foot over the frames where that point is still (slower than ``speed_tol_m_s``), and lies in the
+    lowest half of the sole heights: where feet rest is the floor.  Without them, or when no point is
+    ever still, it is the ``percentile`` (default 5th) of the feet's lowest points over the clip.
+    """
+    lows = sole_heights(foot_pts)
+    fallback = float(np.percentile(lows, percentile))
+    if fps is None or metres_per_unit is None:
+        return fallback
+    still = []
+    for s in sorted(foot_pts):
+        p = foot_pts[s]
+        k = p[..., 2].argmin(axis=-1)
+        sp = point_speeds(p, fps)[np.arange(len(p)), k] * metres_per_unit
+        z = p[np.arange(len(p)), k, 2]
+        still.append(z[sp < speed_tol_m_s])
+    z = np.concatenate(still)
+    if len(z) == 0:
+        return fallback
+    z = z[z <= np.median(lows)]
+    return float(np.median(z)) if len(z) else fallback
+
+
+def _fill_short_runs(mask: np.ndarray, n: int) -> np.ndarray:
+    """Flip runs (of either value) shorter than ``n`` frames to the value around them."""
+    out = np.asarray(mask, bool).copy()
+    if n <= 1 or len(out) < 3:
+        return out
+    for _ in range(2):  # first the short gaps, then the short islands
+        change = np.flatnonzero(np.diff(out.astype(np.int8))) + 1
+        starts = np.concatenate([[0], change])
+        ends = np.concatenate([change, [len(out)]])
+        for a, b in zip(starts, ends, strict=True):
+            if b - a < n and a > 0 and b < len(out):
+                out[a:b] = out[a - 1]
+    return out
+
+
+def planted_feet(foot_pts: dict[str, np.ndarray], fps: float, metres_per_unit: float,
+                 ground: float | None = None, height_tol_m: float = HEIGHT_TOL_M,
+                 speed_tol_m_s: float = SPEED_TOL_M_S, flicker_s: float = FLICKER_S) -> dict[str, np.ndarray]:
+    """Side -> (F,) bool: is the foot planted on each frame (Sections III-B, IV).
+
+    A foot is planted when at least one of its contact points is within ``height_tol_m`` (default
+    5 cm) of the floor and moves slower than ``speed_tol_m_s`` (default 0.5 m/s) at the same time.
+    Runs shorter than ``flicker_s`` (0.025 s: one frame at 30 fps, three at 120 fps) are smoothed away.
+    ``ground`` defaults to :func:`ground_height`.
+    """
+    if not metres_per_unit > 0:
+        raise ValueError(f"metres per unit must be positive, not {metres_per_unit}")
+    if ground is None:
+        ground = ground_height(foot_pts, fps, metres_per_unit)
+    h_tol = height_tol_m / metres_per_unit
+    v_tol = speed_tol_m_s / metres_per_unit
+    n = max(1, int(round(flicker_s * fps)) + 1)
+    out = {}
+    for s, p in foot_pts.items():
+        near = p[..., 2] - ground < h_tol
+        slow = point_speeds(p, fps) < v_tol
+        out[s] = _fill_short_runs((near & slow).any(axis=-1), n)
+    return out
+
+
+def _hull_ccw(xy: np.ndarray) -> np.ndarray:
+    """Convex hull (N, 2) of points, counter-clockwise; a segment or a point when they are degenerate."""
+    xy = np.unique(np.asarray(xy, float).round(12), axis=0)
+    if len(xy) <= 2:
+        return xy
+    try:
+        hull = ConvexHull(xy)
+        return xy[hull.vertices]  # scipy orders 2-D hull vertices counter-clockwise
+    except QhullError:
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+        i, j = np.unravel_index(d.argmax(), d.shape)
+        return xy[[i, j]]
+
+
+def support_points(foot_pts: dict[str, np.ndarray], planted: dict[str, np.ndarray], frame: int,
+                   ground: float | None = None, max_height: float | None = None) -> np.ndarray:
+    """(N, 3) contact points of the feet planted on ``frame``.
+
+    With ``ground`` and ``max_height`` (Blender units) only the points of a planted foot lower than
+    ``ground + max_height`` count (a heel already lifted does not support); a planted foot always keeps
+    at least its lowest point.
+    """
+    pts = []
+    for s in sorted(foot_pts):
+        if not bool(planted[s][frame]):
+            continue
+        p = foot_pts[s][frame]
+        if ground is not None and max_height is not None:
+            keep = p[:, 2] < ground + max_height
+            keep[p[:, 2].argmin()] = True
+            p = p[keep]
+        pts.append(p)
+    return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def support_polygon(foot_pts: dict[str, np.ndarray], planted: dict[str, np.ndarray], frame: int,
+                    ground: float | None = None, max_height: float | None = None) -> np.ndarray:
+    """(N, 2) the support polygon on ``frame`` (Section IV, Fig. 5), counter-clockwise.
+
+    The convex hull (scipy's ``ConvexHull``) of the planted feet's contact points projected on the
+    ground plane; (0, 2) when no foot is planted.  See :func:`support_points` for ``ground`` and
+    ``max_height``.
+    """
+    pts = support_points(foot_pts, planted, frame, ground, max_height)
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    return _hull_ccw(pts[:, :2])
+
+
+def _margins(p: np.ndarray, polys: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Signed margins (F,) of points (F, 2) to padded CCW polygons (F, N, 2) with ``counts`` vertices."""
+    f, nmax = polys.shape[:2]
+    out = np.full(f, np.nan)
+    if nmax == 0:
+        return out
+    idx = np.arange(nmax)
+    # Pad each polygon by repeating its last vertex; the next vertex of the last real one is the first.
+    last = np.maximum(counts - 1, 0)
+    cur = np.minimum(idx[None, :], last[:, None])
+    nxt = np.where(idx[None, :] >= last[:, None], 0, idx[None, :] + 1)
+    rows = np.arange(f)[:, None]
+    a, b = polys[rows, cur], polys[rows, nxt]  # (F, N, 2)
+    e = b - a
+    w = p[:, None, :] - a
+    ee = np.sum(e * e, axis=-1)
+    t = np.divide(np.sum(w * e, axis=-1), ee, out=np.zeros_like(ee), where=ee > 0).clip(0.0, 1.0)
+    dist = np.linalg.norm(w - t[..., None] * e, axis=-1).min(axis=1)
+    cross = e[..., 0] * w[..., 1] - e[..., 1] * w[..., 0]
+    inside = (cross >= -1e-12 * np.maximum(ee, 1.0)).all(axis=1) & (counts >= 3)
+    out = np.where(inside, dist, -dist)
+    out[counts == 0] = np.nan
+    return out
+
+
+def support_margin(com_xy: np.ndarray, polygon: np.ndarray) -> float:
+    """Signed distance of a ground point (2,) to a CCW polygon (N, 2), in the same units (Section IV).
+
+    Positive inside (the distance to the nearest edge), negative outside (minus the distance to the
+    polygon), zero on the boundary; a one- or two-point "polygon" (a point, a segment) has no inside.
+    NaN when the polygon is empty (no foot planted).
+    """
+    poly = np.asarray(polygon, float).reshape(-1, 2)
+    p = np.asarray(com_xy, float).reshape(1, 2)
+    return float(_margins(p, poly[None], np.array([len(poly)]))[0])
+
+
+def support_margins(com_xy: np.ndarray, foot_pts: dict[str, np.ndarray], planted: dict[str, np.ndarray],
+                    ground: float | None = None, max_height: float | None = None) -> np.ndarray:
+    """(F,) :func:`support_margin` of the ground-projected COM (F, 2) on every frame (Section IV).
+
+    NaN on frames with no planted foot.  The hulls are built per frame; the distances are vectorised.
+    """
+    com_xy = np.asarray(com_xy, float)[:, :2]
+    polys = [support_polygon(foot_pts, planted, f, ground, max_height) for f in range(len(com_xy))]
+    counts = np.array([len(q) for q in polys], int)
+    nmax = int(counts.max(initial=0))
+    pad = np.zeros((len(polys), nmax, 2))
+    for f, q in enumerate(polys):
+        if len(q):
+            pad[f, : len(q)] = q
+            pad[f, len(q):] = q[-1]
+    return _margins(com_xy, pad, counts)
