@@ -31,6 +31,7 @@ from .rig import RigModel
 from .rules import Controls
 from .skeleton import PoseChannels
 from .threat import Threat
+from .timing import STARTLE_S
 
 #: Look-ahead of the paper: 10 frames at 120 Hz.
 LOOKAHEAD_S: float = 10.0 / 120.0
@@ -481,7 +482,7 @@ def frame_channels(pose: PoseChannels, i: int) -> PoseChannels:
 
 
 def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: float, threat: Threat,
-               planted: dict[str, np.ndarray], ground: float, startle_delay_s: float = 0.155
+               planted: dict[str, np.ndarray], ground: float, startle_delay_s: float = STARTLE_S
                ) -> AnticipationPoses:
     """The origination, startle and sustained poses of ``threat`` on a clip (Sections III-B to IV).
 
@@ -492,7 +493,8 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
         fps: frames per second (look-ahead and startle timing are in seconds).
         threat: the threat; ``threat.impact_frame`` is a scene frame of ``pose.frames``.
         planted: side -> (F,) planted flags of the clip; ``ground``: floor height (world units).
-        startle_delay_s: when the startle peaks after recognition (Section V-B: 130-180 ms).
+        startle_delay_s: when the startle peaks after recognition (Section V-B: 130-180 ms); the startle
+            pose is built on the mocap frame a look-ahead after that (Section III-D).
     """
     frames = np.asarray(pose.frames, float)
     fi = int(np.argmin(np.abs(frames - threat.impact_frame)))

@@ -221,7 +221,7 @@ class PointRig:
                  swivels: dict[str, np.ndarray] | None = None,
                  arm_poles: dict[str, np.ndarray] | None = None,
                  fix_feet: bool = True, ankle_targets: dict[str, np.ndarray] | None = None,
-                 elbow_flex: dict[str, np.ndarray] | None = None) -> PoseState:
+                 elbow_flex: dict[str, np.ndarray] | None = None, outward: bool = True) -> PoseState:
         """Move the points of ``k`` candidates (Sections III-C and IV).
 
         Args:
@@ -239,6 +239,8 @@ class PointRig:
             ankle_targets: side -> (K, 3) new ankle positions (planting a foot, Section III-B); the foot
                 moves rigidly with its ankle.
             elbow_flex: side -> (K,) extra elbow flexion (radians) about the elbow's hinge axis (startle).
+            outward: swivels are "outward positive" on both sides (Block); False takes them as measured by
+                :func:`.ik.swivel_angle` about the shoulder-to-wrist axis (synthesis interpolates those).
         """
         base = self.frame_positions
         if len(base) not in (1, k):
@@ -284,7 +286,7 @@ class PointRig:
                     target = ankle_targets[side]
                 chains.append(("leg_" + side, self.leg[side], np.broadcast_to(target, (k, 3)), None, None))
         if chains:
-            self._solve_chains(pts, deltas, reached, chains, base)
+            self._solve_chains(pts, deltas, reached, chains, base, outward)
         return PoseState(points=pts, deltas=deltas, reached=reached)
 
     def _turn(self, pts: np.ndarray, deltas: np.ndarray, bone: int, rot: np.ndarray,
@@ -297,7 +299,7 @@ class PointRig:
         deltas[:, sub] = rot[:, None] @ deltas[:, sub]
 
     def _solve_chains(self, pts: np.ndarray, deltas: np.ndarray, reached: dict[str, np.ndarray],
-                      chains: list, base: np.ndarray) -> None:
+                      chains: list, base: np.ndarray, outward: bool = True) -> None:
         """Re-solve arm and leg chains by two-bone IK in one batch (Sections III-C-4, IV, V-A).
 
         Arms: elbow swivel from ``pole`` (default elbow down), positive outward on both sides; the hand
@@ -313,8 +315,8 @@ class PointRig:
                 p = np.broadcast_to(DEFAULT_POLE if pole is None else pole, (k, 3))
                 # "Outward" must mean away from the body on both sides: flip the sign where needed.
                 centre = pts[:, self.role_point("back")] if "back" in self.role_map else pts[:, 0]
-                outward = cross3(target - r, p)
-                sign = np.where(np.sum(outward * (r - centre), axis=1) >= 0, 1.0, -1.0)
+                out_dir = cross3(target - r, p)
+                sign = np.where(np.sum(out_dir * (r - centre), axis=1) >= 0, 1.0, -1.0) if outward else 1.0
                 sw.append(sign * (0.0 if swivel is None else np.broadcast_to(swivel, (k,))))
             else:
                 axis = target - r

@@ -1,0 +1,99 @@
+"""Timing of the anticipation (Section V-B, Fig. 6).
+
+All durations are seconds and convert to frames at the scene's frame rate, so 24, 30, 60 and 120 fps
+give the same motion in time.
+
+* recognition at ``impact - TTC`` (the TTC within 0.25-1.0 s, Section V-B);
+* an optional startle peaking 130-180 ms after recognition (we use :data:`STARTLE_S`, 150 ms);
+* the sustained pose reached "just in time", :data:`SLACK_S` before the impact;
+* with no collision (a kinematic-only bake, or a miss) the pose is held about a third of a second
+  (:data:`HOLD_S`), then blended back to the mocap over :data:`RETURN_S`;
+* with a collision the physics issue's dynamic response follows the impact (50-100 ms of contact);
+  :data:`CONTACT_S` is reserved for it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .threat import TTC_RANGE
+
+#: Startle peak after recognition (Section V-B: 130-180 ms, from Cooke et al.).
+STARTLE_S: float = 0.150
+STARTLE_RANGE_S: tuple[float, float] = (0.130, 0.180)
+#: The sustained pose is complete this long before the impact ("just in time", with slack).
+SLACK_S: float = 1.0 / 30.0
+#: Hold of the sustained pose when nothing collides (Section V-B: "about a third of a second").
+HOLD_S: float = 1.0 / 3.0
+#: Blend back to the mocap after the hold.
+RETURN_S: float = 0.30
+#: Burst of pure physics after contact (Section V-B: 50-100 ms), for the dynamic response.
+CONTACT_S: float = 0.075
+
+
+class TimingError(ValueError):
+    """The clip cannot hold the anticipation (e.g. the impact is too close to its start)."""
+
+
+@dataclass
+class Timing:
+    """Scene frames (fractional) of each phase of one threat's anticipation (Fig. 6)."""
+
+    recognize: float
+    startle: float | None
+    sustain: float
+    impact: float
+    hold_end: float
+    ret: float
+    fps: float
+
+    def as_dict(self) -> dict[str, float | None]:
+        return asdict(self)
+
+    @property
+    def window(self) -> tuple[int, int]:
+        """First and last integer frames the synthesis writes (recognition to return)."""
+        return int(np.ceil(self.recognize - 1e-9)), int(np.floor(self.ret + 1e-9))
+
+
+def timing(impact_frame: float, fps: float, ttc: float, startle: bool = True,
+           first_frame: float | None = None, last_frame: float | None = None,
+           startle_s: float = STARTLE_S, slack_s: float = SLACK_S, hold_s: float = HOLD_S,
+           return_s: float = RETURN_S) -> Timing:
+    """The frames of every phase (Section V-B); TimingError when the clip is too short for them.
+
+    ``first_frame``/``last_frame`` bound the clip: the recognition must not come before its start (the
+    message says how much time there is), and the return is clipped to its end.
+    """
+    if not fps > 0:
+        raise TimingError(f"the frame rate must be positive, not {fps}")
+    ttc = float(np.clip(ttc, *TTC_RANGE))
+    if not STARTLE_RANGE_S[0] <= startle_s <= STARTLE_RANGE_S[1]:
+        raise TimingError(f"the startle must peak 130-180 ms after recognition, not "
+                          f"{startle_s * 1000:.0f} ms")
+    rec = impact_frame - ttc * fps
+    if first_frame is not None and rec < first_frame - 1e-6:
+        have = (impact_frame - first_frame) / fps
+        raise TimingError(f"the impact at frame {impact_frame:g} leaves only {have:.3f} s after the clip's "
+                          f"start (frame {first_frame:g}) but the recognition time (TTC) is {ttc:.3f} s: "
+                          f"move the impact at least {ttc * fps - (impact_frame - first_frame):.1f} frames "
+                          f"later or shorten the TTC")
+    sustain = impact_frame - slack_s * fps
+    st = rec + startle_s * fps if startle else None
+    if st is not None and st >= sustain:
+        st = None  # no room for a startle before the sustained pose
+    hold_end = impact_frame + hold_s * fps
+    ret = hold_end + return_s * fps
+    if last_frame is not None:
+        ret = min(ret, float(last_frame))
+        hold_end = min(hold_end, ret)
+    return Timing(recognize=rec, startle=st, sustain=sustain, impact=float(impact_frame), hold_end=hold_end,
+                  ret=ret, fps=float(fps))
+
+
+def ease(t: np.ndarray) -> np.ndarray:
+    """Ease-in / ease-out weight on [0, 1] (smoothstep ``3t^2 - 2t^3``): zero slope at both ends."""
+    t = np.clip(np.asarray(t, float), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
