@@ -1,0 +1,240 @@
+"""Read an armature's action into :class:`~..core.skeleton.PoseChannels`, write channels to a new action.
+
+The skeleton of Section III-B is driven by the rig's keys.  Reading evaluates the action's F-Curves on
+the requested frames, in each bone's own rotation mode, and converts rotations to quaternions; channels
+with no keys take the pose bone's current value, as Blender's own evaluation does.  Writing creates a new
+action (never touching existing ones) with one key per frame per channel, fast: ``keyframe_points.add``
+then ``foreach_set``.  Works on 4.2 (legacy ``action.fcurves``) and 4.4+/5.0 (slotted, layered actions)
+through :mod:`..compat`.
+
+Not evaluated: NLA strips and tracks, drivers, constraints, the action's influence and blend mode.
+"""
+
+from __future__ import annotations
+
+import re
+
+import bpy
+import numpy as np
+
+from .. import compat
+from ..core.rotations import from_quaternions, to_quaternions
+from ..core.skeleton import EULER_MODES, PoseChannels
+from .armature import skeleton_from_armature
+
+#: The rotation property Blender animates for each rotation mode, and its width.
+_ROTATION_PROP = {"QUATERNION": ("rotation_quaternion", 4), "AXIS_ANGLE": ("rotation_axis_angle", 4)}
+_ROTATION_PROP.update({m: ("rotation_euler", 3) for m in EULER_MODES})
+
+_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(location|rotation_quaternion|rotation_euler|'
+                   r'rotation_axis_angle|scale)$')
+_FRAME_TOL = 1e-4
+
+
+def _unescape(name: str) -> str:
+    return re.sub(r"\\(.)", r"\1", name)
+
+
+def _bone_path(bone: str, prop: str) -> str:
+    return f'pose.bones["{bpy.utils.escape_identifier(bone)}"].{prop}'
+
+
+def action_fcurves(action: bpy.types.Action, obj: bpy.types.Object | None = None) -> list:
+    """The F-Curves of ``action`` for ``obj``'s slot (4.4+/5.0), or ``action.fcurves`` (4.2)."""
+    if action is None:
+        raise ValueError("no action given")
+    return compat.fcurves_of(action, obj)
+
+
+def _linear_enum() -> int:
+    return bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items["LINEAR"].value
+
+
+def _default_frames(action: bpy.types.Action) -> np.ndarray:
+    start, end = action.frame_range
+    first, last = int(np.ceil(start - _FRAME_TOL)), int(np.floor(end + _FRAME_TOL))
+    return np.arange(first, max(first, last) + 1, dtype=float)
+
+
+def _fcurve_values(fc, frames: np.ndarray) -> np.ndarray | None:
+    """The curve's values on ``frames`` (None when the curve does nothing: muted or without keys).
+
+    Fast paths: keys on every requested frame (the key values are the curve's values there, whatever
+    the interpolation), or an all-linear curve with constant extrapolation (``np.interp``); otherwise
+    Blender's own ``fcurve.evaluate``.
+    """
+    if fc.mute:
+        return None
+    points = fc.keyframe_points
+    n = len(points)
+    if n == 0:
+        return None if not len(fc.modifiers) else np.array([fc.evaluate(f) for f in frames])
+    if len(fc.modifiers):
+        return np.array([fc.evaluate(f) for f in frames])
+    co = np.empty(2 * n, dtype=np.float32)
+    points.foreach_get("co", co)
+    kx, ky = co[0::2].astype(float), co[1::2].astype(float)
+    pos = np.clip(np.searchsorted(kx, frames - _FRAME_TOL), 0, n - 1)
+    if np.all(np.abs(kx[pos] - frames) <= _FRAME_TOL) and np.all(np.diff(kx) > 0):
+        return ky[pos]
+    interp = np.empty(n, dtype=np.int32)
+    points.foreach_get("interpolation", interp)
+    if fc.extrapolation == "CONSTANT" and np.all(interp == _linear_enum()) and np.all(np.diff(kx) > 0):
+        return np.interp(frames, kx, ky)
+    return np.array([fc.evaluate(f) for f in frames])
+
+
+def _current(obj: bpy.types.Object, names: list[str], prop: str, width: int) -> np.ndarray:
+    """(B, width) the pose bones' current values of ``prop``, in ``names`` order."""
+    bones = obj.pose.bones
+    buf = np.empty(len(bones) * width, dtype=np.float32)
+    bones.foreach_get(prop, buf)
+    order = {pb.name: i for i, pb in enumerate(bones)}
+    return buf.reshape(-1, width)[[order[n] for n in names]].astype(float)
+
+
+def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = None, frames=None
+                       ) -> tuple[PoseChannels, dict[str, list[str]]]:
+    """Channels of every bone of ``obj`` on ``frames``, from ``action`` (Section III-B skeleton pose).
+
+    ``action`` defaults to the object's active action, ``frames`` to every integer frame of the
+    action's frame range.  Returns the channels (bones in :func:`skeleton_from_armature` order) and a
+    dict ``bone -> ['location' | 'rotation' | 'scale']`` of channels that have no keys in the action
+    (they take the pose bone's current value, as Blender does).  A connected bone's location is never
+    reported: Blender ignores it.  Rotations are read in each bone's own rotation mode.
+    """
+    skel = skeleton_from_armature(obj)
+    if action is None:
+        ad = obj.animation_data
+        action = ad.action if ad is not None else None
+        if action is None:
+            raise ValueError(f"armature {obj.name!r} has no action to read")
+    frames = _default_frames(action) if frames is None else np.atleast_1d(np.asarray(frames, dtype=float))
+    if frames.ndim != 1 or len(frames) == 0:
+        raise ValueError("frames must be a non-empty list of frame numbers")
+
+    names = skel.names
+    index = {n: i for i, n in enumerate(names)}
+    curves: dict[tuple[int, str], dict[int, object]] = {}
+    for fc in action_fcurves(action, obj):
+        m = _PATH.match(fc.data_path)
+        if m is None:
+            continue
+        bone = index.get(_unescape(m.group(1)))
+        if bone is not None:
+            curves.setdefault((bone, m.group(2)), {})[fc.array_index] = fc
+
+    n_frames, n_bones = len(frames), len(names)
+
+    def channel(prop: str, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """(F, B, width) values and (B,) whether any curve animated the property."""
+        vals = np.repeat(_current(obj, names, prop, width)[None], n_frames, axis=0)
+        keyed = np.zeros(n_bones, dtype=bool)
+        for (bone, p), by_index in curves.items():
+            if p != prop:
+                continue
+            for k, fc in by_index.items():
+                if 0 <= k < width:
+                    v = _fcurve_values(fc, frames)
+                    if v is not None:
+                        vals[:, bone, k] = v
+                        keyed[bone] = True
+        return vals, keyed
+
+    location, loc_keyed = channel("location", 3)
+    scale, scale_keyed = channel("scale", 3)
+    rotation = np.zeros((n_frames, n_bones, 4))
+    rot_keyed = np.zeros(n_bones, dtype=bool)
+    modes = skel.rotation_modes
+    for mode in sorted(set(modes)):
+        prop, width = _ROTATION_PROP[mode]
+        idx = np.array([i for i, m in enumerate(modes) if m == mode])
+        vals, keyed = channel(prop, width)
+        rotation[:, idx] = to_quaternions(vals[:, idx], mode)
+        rot_keyed[idx] = keyed[idx]
+
+    missing: dict[str, list[str]] = {}
+    for i, name in enumerate(names):
+        gone = []
+        if not loc_keyed[i] and not skel.connected[i]:
+            gone.append("location")
+        if not rot_keyed[i]:
+            gone.append("rotation")
+        if not scale_keyed[i]:
+            gone.append("scale")
+        if gone:
+            missing[name] = gone
+    return PoseChannels(frames, location, rotation, scale), missing
+
+
+def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: list[str] | None = None,
+                 assign: bool = False) -> bpy.types.Action:
+    """A NEW action named ``name`` (Blender adds ``.001`` if taken) holding ``pose`` for ``bones``.
+
+    One linear key per frame per channel, written with ``keyframe_points.add`` + ``foreach_set``
+    (``fcurve.update()`` only when ``pose.frames`` are not strictly increasing, as Blender's own
+    ``KeyframesCo`` does): location (not for connected bones, which ignore it), rotation in each
+    bone's own rotation mode (Euler continuous from frame to frame, quaternions sign continuous) and
+    scale, F-Curves grouped by bone name.  On 4.4+/5.0 the action gets a slot for ``obj``, a layer, a
+    keyframe strip and the slot's channelbag.  Existing actions are never modified; ``assign`` makes
+    the new action (and its slot) ``obj``'s active one.  ``pose`` holds every bone of
+    :func:`skeleton_from_armature` (as :func:`read_pose_channels` returns it).  Section III-B.
+    """
+    skel = skeleton_from_armature(obj)
+    n_bones = len(skel)
+    if pose.rotation.shape[1:] != (n_bones, 4) or pose.location.shape[1:] != (n_bones, 3):
+        raise ValueError(f"pose has {pose.rotation.shape[1]} bones, armature {obj.name!r} has {n_bones}")
+    if len(pose.frames) == 0:
+        raise ValueError("pose has no frames")
+    names = list(skel.names) if bones is None else list(bones)
+    known = set(skel.names)
+    unknown = [b for b in names if b not in known]
+    if unknown:
+        raise ValueError(f"no bone named {', '.join(map(repr, unknown))} in armature {obj.name!r}")
+    idx = np.array([skel.index(b) for b in names], dtype=int)
+
+    frames = np.asarray(pose.frames, dtype=np.float32)
+    n = len(frames)
+    modes = [obj.pose.bones[b].rotation_mode for b in names]
+    rot_values: dict[int, np.ndarray] = {}
+    for mode in sorted(set(modes)):
+        sel = [j for j, m in enumerate(modes) if m == mode]
+        vals = from_quaternions(pose.rotation[:, idx[sel]], mode)
+        for k, j in enumerate(sel):
+            rot_values[j] = vals[:, k]
+
+    action = bpy.data.actions.new(name)
+    writer = compat.FCurveWriter(action, obj)
+    co = np.empty(2 * n, dtype=np.float32)
+    co[0::2] = frames
+    interp = np.full(n, _linear_enum(), dtype=np.int32)
+
+    new = writer.new
+    # Like Blender's own KeyframesCo, skip fcurve.update() (sorting, handles) when the keys already are
+    # in order with no duplicate frames and linear: it is a third of the writing time.
+    needs_update = not bool(np.all(np.diff(frames) > 0))
+
+    def put(bone: str, prop: str, values: np.ndarray) -> None:
+        path = _bone_path(bone, prop)
+        for k in range(values.shape[1]):
+            fc = new(path, k, bone)
+            points = fc.keyframe_points
+            points.add(n)
+            co[1::2] = values[:, k]
+            points.foreach_set("co", co)
+            points.foreach_set("interpolation", interp)
+            if needs_update:
+                fc.update()
+
+    for j, bone in enumerate(names):
+        i = idx[j]
+        if not skel.connected[i]:
+            put(bone, "location", pose.location[:, i])
+        put(bone, _ROTATION_PROP[modes[j]][0], rot_values[j])
+        put(bone, "scale", pose.scale[:, i])
+    if assign:
+        compat.assign_action(obj, action, writer.slot)
+    return action
+
+
+__all__ = ["action_fcurves", "read_pose_channels", "write_action"]

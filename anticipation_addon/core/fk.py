@@ -1,0 +1,511 @@
+"""Forward and inverse kinematics of the skeleton, vectorised over frames (Section III-B).
+
+The paper's character (Section III-B, Fig. 3) is a hierarchy of rigid segments whose world transforms
+follow from the joint rotations.  Here the hierarchy is the armature's own, and the maths is Blender's
+(``BKE_pose_where_is_bone``, ``BKE_bone_parent_transform_calc_from_matrices``) so results match
+``PoseBone.matrix`` after ``scene.frame_set``:
+
+* ``matrix_basis = T(location) R S``; a *connected* bone ignores its location, as Blender does.
+* A bone's armature-space matrix is its parent transform applied to its basis: with full inheritance
+  ``parent_pose @ offset @ basis`` (``offset`` = the bone's rest matrix relative to its parent's).
+  Hinge bones (``use_inherit_rotation = False``), every ``inherit_scale`` mode ('FULL', 'FIX_SHEAR',
+  'ALIGNED', 'AVERAGE', 'NONE', 'NONE_LEGACY') and ``use_local_location = False`` follow Blender's
+  formulas.  Constraints, drivers and B-Bone properties are not evaluated.
+
+All functions work on ``F`` frames at once.  Every bone's ``offset @ basis`` for every frame comes from
+one small matrix product per bone (the quaternion-to-matrix map is quadratic, so it is linear in the
+products of the quaternion's components); the only Python loop is over the depth levels of the
+hierarchy (a level's bones are batched), plus one step per bone that needs Blender's special
+inheritance rules.  An ``inherit_scale`` mode this module does not know raises NotImplementedError
+naming the bone.  Per-skeleton constants are cached: a :class:`Skeleton` is rest data, not edited in
+place.  Matrices are float64 ``(F, B, 4, 4)``, the 3x3 part's columns being the bone's X, Y, Z axes.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Sequence
+
+import numpy as np
+
+from .rotations import matrices_to_quaternions, quaternions_to_matrices
+from .skeleton import PoseChannels, Skeleton
+
+#: ``Bone.inherit_scale`` modes implemented (all of Blender's).
+INHERIT_SCALE_MODES: tuple[str, ...] = ("FULL", "FIX_SHEAR", "ALIGNED", "AVERAGE", "NONE", "NONE_LEGACY")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Small vectorised matrix helpers (Blender's math_matrix.cc, on the 3x3 part, columns = axes).
+
+
+def _column_norms(m: np.ndarray) -> np.ndarray:
+    """(..., 3) lengths of the X, Y, Z columns of the 3x3 part (``mat4_to_size``)."""
+    return np.linalg.norm(m[..., :3, :3], axis=-2)
+
+
+def _scale_columns(m: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """A copy of ``m`` with its first three columns' 3D parts scaled by ``s`` (``rescale_m4``)."""
+    out = m.copy()
+    out[..., :3, :3] *= s[..., None, :]
+    return out
+
+
+def _normalise_columns(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(``normalize_m4_ex``) the matrix with unit axis columns, and the columns' former lengths."""
+    n = _column_norms(m)
+    out = m.copy()
+    out[..., :3, :3] /= np.where(n == 0.0, 1.0, n)[..., None, :]
+    return out, n
+
+
+def _orthogonalize_stable_y(m: np.ndarray, normalize: bool) -> np.ndarray:
+    """Blender's ``orthogonalize_m4_stable(m, 1, normalize)``: keep Y, make X and Z orthogonal to it.
+
+    Vectorised over leading dimensions.  With ``normalize`` the axes come out unit length; without,
+    the shear is removed preserving area and proportion, as Blender does.
+    """
+    out = m.copy()
+    v1 = out[..., :3, 1]
+    v2 = out[..., :3, 0]
+    v3 = out[..., :3, 2]
+    len_sq_v1 = np.sum(v1 * v1, axis=-1, keepdims=True)
+    pos = len_sq_v1 > 0.0
+    safe = np.where(pos, len_sq_v1, 1.0)
+    v2 = np.where(pos, v2 - v1 * np.sum(v2 * v1, axis=-1, keepdims=True) / safe, v2)
+    v3 = np.where(pos, v3 - v1 * np.sum(v3 * v1, axis=-1, keepdims=True) / safe, v3)
+    if normalize:
+        v1 = np.where(pos, v1 / np.sqrt(safe), v1)
+    len2 = np.linalg.norm(v2, axis=-1, keepdims=True)
+    len3 = np.linalg.norm(v3, axis=-1, keepdims=True)
+    n2 = v2 / np.where(len2 == 0.0, 1.0, len2)
+    n3 = v3 / np.where(len3 == 0.0, 1.0, len3)
+    cos = np.sum(n2 * n3, axis=-1, keepdims=True)
+    fix = (np.abs(cos) > 1e-4) & (np.abs(cos) < 1.0 - np.finfo(np.float32).eps)
+    if np.any(fix):
+        angle = np.arccos(np.clip(cos, -1.0, 1.0))
+        target = angle + (0.5 * np.pi - angle) / 2.0
+        t2 = n2 - n3 * cos
+        t2n = np.linalg.norm(t2, axis=-1, keepdims=True)
+        t2 = t2 * (np.sin(target) / np.where(t2n == 0.0, 1.0, t2n)) + n3 * np.cos(target)
+        t3 = np.cross(np.cross(t2, n3), t2)
+        t3 /= np.where(np.linalg.norm(t3, axis=-1, keepdims=True) == 0.0, 1.0,
+                       np.linalg.norm(t3, axis=-1, keepdims=True))
+        n2 = np.where(fix, t2, n2)
+        n3 = np.where(fix, t3, n3)
+        if not normalize:
+            fac = np.sqrt(np.sin(angle))
+            v2 = np.where(fix, n2 * len2 * fac, v2)
+            v3 = np.where(fix, n3 * len3 * fac, v3)
+    if normalize:
+        v2, v3 = n2, n3
+    out[..., :3, 0] = v2
+    out[..., :3, 1] = v1
+    out[..., :3, 2] = v3
+    return out
+
+
+def _size_fix_shear(m: np.ndarray) -> np.ndarray:
+    """Blender's ``mat4_to_size_fix_shear``: axis lengths rescaled to the matrix's true volume."""
+    size = _column_norms(m)
+    volume = np.prod(size, axis=-1)
+    det = np.linalg.det(m[..., :3, :3])
+    fac = np.cbrt(np.abs(det / np.where(volume == 0.0, 1.0, volume)))
+    return np.where((volume != 0.0)[..., None], size * fac[..., None], size)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Skeleton constants.
+
+
+def offset_matrices(skel: Skeleton) -> np.ndarray:
+    """(B, 4, 4) each bone's rest matrix relative to its parent's (the root's: its own rest matrix).
+
+    Blender's ``BKE_bone_offset_matrix_get``: ``bone_mat`` with the head offset by the parent's length
+    along its Y axis, which equals ``inverse(parent.matrix_local) @ bone.matrix_local``.
+    """
+    rest = np.asarray(skel.rest, float)
+    parents = np.asarray(skel.parents)
+    offs = rest.copy()
+    has = parents >= 0
+    if np.any(has):
+        offs[has] = np.linalg.inv(rest[parents[has]]) @ rest[has]
+    return offs
+
+
+def depth_levels(skel: Skeleton) -> np.ndarray:
+    """(B,) each bone's depth in the hierarchy (roots 0)."""
+    depth = np.zeros(len(skel), dtype=int)
+    for i, p in enumerate(skel.parents):
+        if p >= 0:
+            depth[i] = depth[p] + 1
+    return depth
+
+
+def _is_simple(skel: Skeleton) -> np.ndarray:
+    """(B,) bones whose pose matrix is ``parent_pose @ offset @ basis`` (Blender's usual case)."""
+    parents = np.asarray(skel.parents)
+    full = np.array([m == "FULL" for m in skel.inherit_scale], dtype=bool)
+    local = np.asarray(skel.local_location, bool)
+    inherit = np.asarray(skel.inherit_rotation, bool)
+    return local & ((parents < 0) | (inherit & full))
+
+
+def _check_modes(skel: Skeleton) -> None:
+    for name, mode in zip(skel.names, skel.inherit_scale, strict=True):
+        if mode not in INHERIT_SCALE_MODES:
+            raise NotImplementedError(f"bone {name!r}: inherit_scale mode {mode!r} is not implemented")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Forward kinematics.
+
+
+def _check_pose(skel: Skeleton, pose: PoseChannels) -> None:
+    b = len(skel)
+    for attr, width in (("location", 3), ("rotation", 4), ("scale", 3)):
+        shape = getattr(pose, attr).shape
+        if len(shape) != 3 or shape[1:] != (b, width):
+            raise ValueError(f"pose {attr} has shape {shape}, expected (frames, {b}, {width})")
+
+
+def _assemble(rot: np.ndarray, loc: np.ndarray) -> np.ndarray:
+    out = np.zeros(rot.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = loc
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _basis_location(skel: Skeleton, pose: PoseChannels) -> np.ndarray:
+    """(F, B, 3) locations as Blender uses them: zero for connected bones."""
+    return np.where(np.asarray(skel.connected, bool)[None, :, None], 0.0, pose.location)
+
+
+def basis_matrices(skel: Skeleton, pose: PoseChannels) -> np.ndarray:
+    """(F, B, 4, 4) each bone's local transform ``T(location) R S`` (Blender's ``matrix_basis``).
+
+    Connected bones have no translation, as in Blender, whose ``BKE_pchan_to_mat4`` drops the location
+    of a connected bone.  Section III-B.
+    """
+    _check_pose(skel, pose)
+    rot = quaternions_to_matrices(pose.rotation) * np.asarray(pose.scale, float)[..., None, :]
+    return _assemble(rot, _basis_location(skel, pose))
+
+
+def _parent_transform(skel: Skeleton, i: int, parent_pose: np.ndarray | None, offs: np.ndarray):
+    """Blender's ``BoneParentTransform`` of bone ``i`` on every frame: (rotscale, loc_mat, post_scale).
+
+    ``parent_pose`` is (F, 4, 4) or None for a root.  Shapes (F, 4, 4), (F, 4, 4), (F, 3).
+    """
+    local = bool(skel.local_location[i])
+    if parent_pose is None:
+        n = 1
+        rotscale = offs[None]
+        if local:
+            loc_mat = rotscale
+        else:
+            loc_mat = np.eye(4)[None].copy()
+            loc_mat[:, :3, 3] = offs[:3, 3]
+        return rotscale, loc_mat, np.ones((n, 3))
+    mode = skel.inherit_scale[i]
+    if mode not in INHERIT_SCALE_MODES:
+        raise NotImplementedError(f"bone {skel.names[i]!r}: inherit_scale mode {mode!r} is not implemented")
+    f = parent_pose.shape[0]
+    post_scale = np.ones((f, 3))
+    use_rotation = bool(skel.inherit_rotation[i])
+    full = use_rotation and mode == "FULL"
+    if full:
+        rotscale = parent_pose @ offs
+    else:
+        if use_rotation:
+            tmat = parent_pose
+            if mode in ("NONE", "AVERAGE"):
+                tmat = _orthogonalize_stable_y(tmat, True)
+            elif mode == "ALIGNED":
+                tmat, post_scale = _normalise_columns(_orthogonalize_stable_y(tmat, False))
+            elif mode == "NONE_LEGACY":
+                tmat, _ = _normalise_columns(tmat)
+        else:
+            p = int(skel.parents[i])
+            tmat = np.broadcast_to(np.asarray(skel.rest[p], float), (f, 4, 4))
+            if mode == "FULL":
+                tmat = _scale_columns(tmat, _column_norms(parent_pose))
+            elif mode == "FIX_SHEAR":
+                tmat = _scale_columns(tmat, _size_fix_shear(parent_pose))
+            elif mode == "ALIGNED":
+                post_scale = _size_fix_shear(parent_pose)
+        if mode == "AVERAGE":
+            vol = np.cbrt(np.abs(np.linalg.det(parent_pose[:, :3, :3])))
+            tmat = tmat.copy()
+            tmat[:, :3, :3] *= vol[:, None, None]
+        rotscale = tmat @ offs
+        if mode == "FIX_SHEAR":
+            rotscale = _orthogonalize_stable_y(rotscale, False)
+    if not local:
+        loc_mat = np.zeros((f, 4, 4))
+        loc_mat[:, :3, :3] = parent_pose[:, :3, :3]
+        loc_mat[:, :3, 3] = (parent_pose @ offs[:, 3])[:, :3]
+        loc_mat[:, 3, 3] = 1.0
+    elif not full:
+        loc_mat = parent_pose @ offs
+    else:
+        loc_mat = rotscale
+    return rotscale, loc_mat, post_scale
+
+
+def _apply_parent(rotscale, loc_mat, post_scale, basis: np.ndarray) -> np.ndarray:
+    """``BKE_bone_parent_transform_apply`` on (F, 4, 4) basis matrices."""
+    out = rotscale @ basis
+    out[..., :3, 3] = (loc_mat[..., :3, :3] @ basis[..., :3, 3, None])[..., 0] + loc_mat[..., :3, 3]
+    out[..., :3, :3] *= post_scale[..., None, :]
+    return out
+
+
+# Quaternion (w, x, y, z) -> rotation matrix is a quadratic form in the 10 products q_k q_l (k <= l) of
+# a unit q.  ``offset @ T(loc) R(q)`` is then linear in the features [q_k q_l, loc, 1]: one small matrix
+# product per bone (a BLAS call) gives every frame's 4x4 local matrix at once.
+_PAIRS: tuple[tuple[int, int], ...] = tuple((k, l) for k in range(4) for l in range(k, 4))
+
+
+def _quadratic_form() -> np.ndarray:
+    """(10, 3, 3): R(q)[i, j] = sum_m Q[m, i, j] * q_k q_l with (k, l) = _PAIRS[m], for unit q."""
+    quad = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+    quad[w, w] = np.eye(3)
+    quad[x, x] = np.diag([1.0, -1.0, -1.0])
+    quad[y, y] = np.diag([-1.0, 1.0, -1.0])
+    quad[z, z] = np.diag([-1.0, -1.0, 1.0])
+    for (a, b), (i, j), sign in (((x, y), (0, 1), 1), ((w, z), (0, 1), -1), ((x, y), (1, 0), 1),
+                                 ((w, z), (1, 0), 1), ((x, z), (0, 2), 1), ((w, y), (0, 2), 1),
+                                 ((x, z), (2, 0), 1), ((w, y), (2, 0), -1), ((y, z), (1, 2), 1),
+                                 ((w, x), (1, 2), -1), ((y, z), (2, 1), 1), ((w, x), (2, 1), 1)):
+        quad[a, b, i, j] += 2.0 * sign
+    return np.array([quad[k, l] for k, l in _PAIRS])
+
+
+_QUAD = _quadratic_form()
+
+
+class _Plan:
+    """Per-skeleton constants of forward kinematics.
+
+    Bones are reordered breadth first (``order``: by depth level; within a level the usual-case bones
+    first, in the order of their parents), so each level's batch is a contiguous slice of the
+    bone-major work arrays, and so, often, are its parents (no gather needed).
+    """
+
+    def __init__(self, skel: Skeleton) -> None:
+        _check_modes(skel)
+        self.rest = skel.rest
+        self.parents = np.asarray(skel.parents)
+        self.offs = offset_matrices(skel)
+        self.simple = _is_simple(skel)
+        self.all_simple = bool(np.all(self.simple))
+        n = len(skel)
+        depth = depth_levels(skel)
+        slot = np.full(n, -1)
+        order: list[int] = []
+        self.levels: list[tuple[int, int, slice | np.ndarray, np.ndarray]] = []
+        for level in range(int(depth.max()) + 1):
+            at = np.flatnonzero(depth == level)
+            parent_slot = np.where(self.parents[at] >= 0, slot[self.parents[at]], -1)
+            at = at[np.lexsort((parent_slot, ~self.simple[at]))]
+            start = len(order)
+            stop = start + int(np.count_nonzero(self.simple[at]))
+            slot[at] = np.arange(start, start + len(at))
+            order.extend(int(i) for i in at)
+            ps = slot[self.parents[at[: stop - start]]]
+            if level == 0 or stop == start:
+                parents: slice | np.ndarray = slice(0, 0)
+            elif np.all(ps == ps[0]):
+                parents = slice(int(ps[0]), int(ps[0]) + 1)  # one parent: broadcast
+            elif np.all(np.diff(ps) == 1):
+                parents = slice(int(ps[0]), int(ps[-1]) + 1)
+            else:
+                parents = ps
+            self.levels.append((start, stop, parents, at[stop - start:]))
+        self.order = np.array(order)
+        self.slot = slot  # bone index -> position in the breadth-first order
+        self.connected = np.asarray(skel.connected, bool)[self.order]
+        # (B, 14, 16), level order: features [q_k q_l (10), loc (3), 1] -> the 16 entries of
+        # offset @ T(loc) R(q).
+        offs = self.offs[self.order]
+        lin = np.zeros((n, 14, 4, 4))
+        lin[:, :10, :3, :3] = np.einsum("bij,mjk->bmik", offs[:, :3, :3], _QUAD)
+        lin[:, 10:13, :3, 3] = offs[:, :3, :3].transpose(0, 2, 1)
+        lin[:, 13, :3, 3] = offs[:, :3, 3]
+        lin[:, 13, 3, 3] = 1.0
+        self.linear = lin.reshape(n, 14, 16)
+        self._buffers: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def buffers(self, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+        """Scratch arrays (features (B, 14, F), chained (B, F, 4, 4)) reused between calls."""
+        if self._buffers is None or self._buffers[0] != n_frames:
+            n = len(self.parents)
+            self._buffers = (n_frames, np.empty((n, 14, n_frames)), np.empty((n, n_frames, 4, 4)))
+        return self._buffers[1:]
+
+
+_PLANS: dict[int, tuple[weakref.ref, _Plan]] = {}
+
+
+def _plan(skel: Skeleton) -> _Plan:
+    """The cached :class:`_Plan` of ``skel`` (skeletons are rest data: not edited in place)."""
+    key = id(skel)
+    hit = _PLANS.get(key)
+    if hit is not None and hit[0]() is skel and hit[1].rest is skel.rest:
+        return hit[1]
+    plan = _Plan(skel)
+    _PLANS[key] = (weakref.ref(skel, lambda _ref, k=key: _PLANS.pop(k, None)), plan)
+    return plan
+
+
+def _local_matrices(plan: _Plan, pose: PoseChannels) -> np.ndarray:
+    """(B, F, 4, 4) in the plan's level order: ``offset @ basis`` of every bone on every frame."""
+    q = np.ascontiguousarray(np.asarray(pose.rotation, float)[:, plan.order].transpose(1, 2, 0))  # (B,4,F)
+    n_bones, n_frames = q.shape[0], q.shape[2]
+    feats, _ = plan.buffers(n_frames)
+    norm2 = np.einsum("bif,bif->bf", q, q)
+    zero = norm2 == 0.0
+    if np.any(zero):  # Blender turns a zero quaternion into (0, 1, 0, 0)
+        q.transpose(0, 2, 1)[zero] = (0.0, 1.0, 0.0, 0.0)
+        norm2[zero] = 1.0
+    for m, (k, l) in enumerate(_PAIRS):
+        np.multiply(q[:, k], q[:, l], out=feats[:, m])
+    feats[:, :10] *= (1.0 / norm2)[:, None, :]
+    feats[:, 10:13] = np.asarray(pose.location, float)[:, plan.order].transpose(1, 2, 0)
+    feats[plan.connected, 10:13] = 0.0
+    feats[:, 13] = 1.0
+    local = np.matmul(feats.transpose(0, 2, 1), plan.linear).reshape(n_bones, n_frames, 4, 4)
+    scale = np.asarray(pose.scale, float)
+    if np.any(scale != 1.0):
+        local[..., :3, :3] *= scale[:, plan.order].transpose(1, 0, 2)[:, :, None, :]
+    return local
+
+
+def _forward(skel: Skeleton, pose: PoseChannels, base: np.ndarray | None) -> np.ndarray:
+    """(F, B, 4, 4) pose matrices, premultiplied by ``base`` (4, 4) when given (all bones simple)."""
+    _check_pose(skel, pose)
+    plan = _plan(skel)
+    local = _local_matrices(plan, pose)
+    out = plan.buffers(len(pose.frames))[1]  # bone-major, level order, while chaining
+    basis = None
+    for level, (start, stop, parents, general) in enumerate(plan.levels):
+        if stop > start:
+            if level == 0:
+                if base is None:
+                    out[start:stop] = local[start:stop]
+                else:
+                    np.matmul(base, local[start:stop], out=out[start:stop])
+            else:
+                np.matmul(out[parents], local[start:stop], out=out[start:stop])
+        for i in general:
+            if basis is None:
+                basis = basis_matrices(skel, pose)
+            p = int(plan.parents[i])
+            parent = None if p < 0 else out[plan.slot[p]]
+            out[plan.slot[i]] = _apply_parent(*_parent_transform(skel, i, parent, plan.offs[i]), basis[:, i])
+    return out.transpose(1, 0, 2, 3)[:, plan.slot]
+
+
+def pose_matrices(skel: Skeleton, pose: PoseChannels) -> np.ndarray:
+    """(F, B, 4, 4) each bone's armature-space matrix on every frame (Blender's ``PoseBone.matrix``).
+
+    Section III-B: the skeleton's segment transforms from the joint channels.
+    """
+    return _forward(skel, pose, None)
+
+
+def world_matrices(skel: Skeleton, pose: PoseChannels) -> np.ndarray:
+    """(F, B, 4, 4) world matrices: ``object_matrix @ pose_matrices`` (Section III-B).
+
+    Correct for any object matrix, including rotated, translated and non-uniformly scaled objects.
+    """
+    obj = np.asarray(skel.object_matrix, float)
+    if _plan(skel).all_simple:
+        return _forward(skel, pose, obj)  # the chain is linear: start it from the object matrix
+    mats = _forward(skel, pose, None)
+    flat = mats.reshape(-1, 4, 4)
+    return np.tensordot(flat, obj, axes=([1], [1])).transpose(0, 2, 1).reshape(mats.shape)
+
+
+def heads_tails(mats: np.ndarray, skel: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """(F, B, 3) heads and tails from pose or world matrices (Blender's ``pose_head``/``pose_tail``).
+
+    The tail is ``matrix @ (0, length, 0)``: the head plus the matrix's Y axis (scale included) times
+    the rest length.  Section III-B: the segment end points.
+    """
+    heads = mats[..., :3, 3]
+    tails = heads + mats[..., :3, 1] * np.asarray(skel.lengths, float)[:, None]
+    return heads.copy(), tails
+
+
+# ----------------------------------------------------------------------------------------------------
+# Inverse: armature-space matrices back to channels.
+
+
+def _decompose(basis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Blender's ``mat4_to_loc_rot_size`` on (..., 4, 4): location, unit quaternion, scale."""
+    m3 = basis[..., :3, :3]
+    scale = np.linalg.norm(m3, axis=-2)
+    neg = np.linalg.det(m3) < 0.0
+    scale = np.where(neg[..., None], -scale, scale)
+    rot = m3 / np.where(scale == 0.0, 1.0, scale)[..., None, :]
+    return basis[..., :3, 3].copy(), matrices_to_quaternions(rot), scale
+
+
+def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequence[float] | np.ndarray
+                                ) -> PoseChannels:
+    """Local channels that reproduce armature-space matrices ``mats`` (F, B, 4, 4) (inverse FK).
+
+    Each bone's basis is its parent transform (computed from the parent's given matrix) inverted and
+    applied to its matrix, as Blender's ``BKE_armature_mat_pose_to_bone`` does, then split into
+    location, rotation (unit quaternion) and scale.  Connected bones get a zero location (Blender
+    ignores it).  This is how an edited pose (Section III-B skeleton, later the synthesised
+    anticipation pose) is turned back into keyable channels.
+    """
+    mats = np.asarray(mats, dtype=float)
+    n_bones = len(skel)
+    if mats.ndim != 4 or mats.shape[1:] != (n_bones, 4, 4):
+        raise ValueError(f"matrices have shape {mats.shape}, expected (frames, {n_bones}, 4, 4)")
+    frames = np.asarray(frames, dtype=float)
+    if frames.shape != (mats.shape[0],):
+        raise ValueError(f"{len(frames)} frames given for {mats.shape[0]} frames of matrices")
+    _check_modes(skel)
+    parents = np.asarray(skel.parents)
+    offs = offset_matrices(skel)
+    simple = _is_simple(skel)
+    basis = np.empty_like(mats)
+    idx = np.flatnonzero(simple)
+    if len(idx):
+        rel = offs[idx][None]
+        child = idx[parents[idx] >= 0]
+        par_mats = np.broadcast_to(np.eye(4), (len(frames), len(idx), 4, 4)).copy()
+        has_parent = parents[idx] >= 0
+        par_mats[:, has_parent] = mats[:, parents[child]]
+        basis[:, idx] = np.linalg.solve(par_mats @ rel, mats[:, idx])
+    for i in np.flatnonzero(~simple):
+        p = int(parents[i])
+        rotscale, loc_mat, post_scale = _parent_transform(skel, i, None if p < 0 else mats[:, p], offs[i])
+        m = mats[:, i].copy()
+        m[:, :3, :3] /= np.where(post_scale == 0.0, 1.0, post_scale)[:, None, :]
+        b = np.linalg.solve(np.broadcast_to(rotscale, m.shape), m)
+        lm = np.broadcast_to(loc_mat, m.shape)
+        b[:, :3, 3] = np.linalg.solve(lm[:, :3, :3], (m[:, :3, 3] - lm[:, :3, 3])[..., None])[..., 0]
+        basis[:, i] = b
+    loc, rot, scale = _decompose(basis)
+    loc[:, np.asarray(skel.connected, bool)] = 0.0
+    return PoseChannels(frames, loc, rot, scale)
+
+
+__all__ = [
+    "INHERIT_SCALE_MODES",
+    "basis_matrices",
+    "channels_from_pose_matrices",
+    "depth_levels",
+    "heads_tails",
+    "offset_matrices",
+    "pose_matrices",
+    "world_matrices",
+]

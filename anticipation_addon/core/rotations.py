@@ -1,0 +1,329 @@
+"""Rotation conversions between Blender's rotation modes and unit quaternions (Section III-B).
+
+The paper's skeleton (Section III-B, Fig. 3) is driven by joint rotations.  Blender stores each pose
+bone's rotation in its own mode: a quaternion, an axis-angle, or an Euler triple in one of six axis
+orders.  This module converts between those modes and unit quaternions ``(w, x, y, z)``, vectorised over
+any leading dimensions (frames, bones).  The Euler and quaternion closed forms are numpy (scipy's
+``Rotation.from_euler`` and ``from_quat`` cost about 1 µs per rotation, which dominated reading and
+writing actions); the tests check them against :mod:`scipy.spatial.transform` and ``mathutils``, and
+matrices go back to quaternions through scipy's ``Rotation.from_matrix``.
+
+Conventions, checked against ``mathutils`` and Blender's evaluated pose bones:
+
+* Euler values are always stored ``(x, y, z)`` (``rotation_euler[0..2]``); the mode names the order in
+  which the axes are applied, so Blender ``'XYZ'`` is extrinsic x, then y, then z (``R = Rz Ry Rx``),
+  scipy's lowercase ``'xyz'``.
+* ``AXIS_ANGLE`` values are ``(angle, x, y, z)``.  A zero axis is the identity, as in Blender.
+* ``QUATERNION`` values are normalised before use, as Blender does; a zero quaternion is what Blender
+  makes of it: a half turn about X.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .skeleton import EULER_MODES, ROTATION_MODES
+
+_AXIS = {"X": 0, "Y": 1, "Z": 2}
+_TWO_PI = 2.0 * np.pi
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in ROTATION_MODES:
+        raise ValueError(f"unknown rotation mode {mode!r}; expected one of {', '.join(ROTATION_MODES)}")
+
+
+def _euler_axes(mode: str) -> list[int]:
+    """Indices into ``(x, y, z)`` of the angles in the order the mode applies them."""
+    return [_AXIS[c] for c in mode]
+
+
+def normalise_quaternions(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` (w, x, y, z); zero quaternions become Blender's ``(0, 1, 0, 0)``."""
+    q = np.asarray(q, dtype=float)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    zero = norm[..., 0] == 0.0
+    out = q / np.where(norm == 0.0, 1.0, norm)
+    if np.any(zero):
+        out[zero] = (0.0, 1.0, 0.0, 0.0)
+    return out
+
+
+def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)`` (w, x, y, z), normalised first.
+
+    A closed-form numpy expression (several times faster than going through scipy for the many small
+    rotations of forward kinematics); the tests check it against scipy and Blender.
+    """
+    q = normalise_quaternions(q)
+    w, x, y, z = (q[..., i] for i in range(4))
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1.0 - 2.0 * (yy + zz)
+    m[..., 0, 1] = 2.0 * (xy - wz)
+    m[..., 0, 2] = 2.0 * (xz + wy)
+    m[..., 1, 0] = 2.0 * (xy + wz)
+    m[..., 1, 1] = 1.0 - 2.0 * (xx + zz)
+    m[..., 1, 2] = 2.0 * (yz - wx)
+    m[..., 2, 0] = 2.0 * (xz - wy)
+    m[..., 2, 1] = 2.0 * (yz + wx)
+    m[..., 2, 2] = 1.0 - 2.0 * (xx + yy)
+    return m
+
+
+def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` of quaternions ``(..., 4)`` (w, x, y, z), broadcasting."""
+    aw, ax, ay, az = (a[..., i] for i in range(4))
+    bw, bx, by, bz = (b[..., i] for i in range(4))
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+def matrices_to_quaternions(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` (w, x, y, z) of rotation matrices ``(..., 3, 3)`` (via scipy)."""
+    m = np.asarray(m, dtype=float)
+    return _from_scipy(Rotation.from_matrix(m.reshape(-1, 3, 3)), m.shape[:-2])
+
+
+def _from_scipy(rot: Rotation, shape: tuple[int, ...]) -> np.ndarray:
+    xyzw = rot.as_quat()
+    return np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1).reshape(shape + (4,))
+
+
+def to_quaternions(values: np.ndarray, mode: str) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` (w, x, y, z) from rotation values in Blender rotation ``mode``.
+
+    ``values`` is ``(..., 3)`` for an Euler mode (``'XYZ'`` ... ``'ZYX'``, angles in radians stored x, y,
+    z), ``(..., 4)`` for ``'AXIS_ANGLE'`` (angle, x, y, z) or ``'QUATERNION'`` (w, x, y, z, normalised
+    here).  Section III-B: the joint rotations of the skeleton.
+    """
+    _check_mode(mode)
+    values = np.asarray(values, dtype=float)
+    if mode == "QUATERNION":
+        if values.shape[-1] != 4:
+            raise ValueError(f"QUATERNION values need 4 components, got shape {values.shape}")
+        return normalise_quaternions(values)
+    if mode == "AXIS_ANGLE":
+        if values.shape[-1] != 4:
+            raise ValueError(f"AXIS_ANGLE values need 4 components (angle, x, y, z), got {values.shape}")
+        angle = values[..., 0]
+        axis = values[..., 1:]
+        norm = np.linalg.norm(axis, axis=-1)
+        ok = norm > 0.0
+        unit = axis / np.where(ok, norm, 1.0)[..., None]
+        half = 0.5 * angle
+        q = np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * unit], axis=-1)
+        q[~ok] = (1.0, 0.0, 0.0, 0.0)
+        return q
+    if values.shape[-1] != 3:
+        raise ValueError(f"Euler values need 3 components, got shape {values.shape}")
+    # Extrinsic axes a, then b, then c: q = q_c(γ) q_b(β) q_a(α), each an elemental rotation.
+    q = None
+    for axis in _euler_axes(mode):
+        half = 0.5 * values[..., axis]
+        elemental = np.zeros(values.shape[:-1] + (4,))
+        elemental[..., 0] = np.cos(half)
+        elemental[..., 1 + axis] = np.sin(half)
+        q = elemental if q is None else quaternion_multiply(elemental, q)
+    return q
+
+
+def _quaternion_continuity(q: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+    """Flip signs along axis 0 (frames) so consecutive quaternions are in the same hemisphere."""
+    ref = np.concatenate([q[:1] if previous is None else np.asarray(previous, float)[None], q[:-1]])
+    if previous is None:
+        ref[0] = q[0]
+    dots = np.einsum("f...i,f...i->f...", q, ref)
+    signs = np.cumprod(np.where(dots < 0.0, -1.0, 1.0), axis=0)
+    return q * signs[..., None]
+
+
+def _euler_continuity(e1: np.ndarray, e2: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+    """Blender's "compatible Euler" choice frame to frame, vectorised over all but the frame axis.
+
+    ``e1``, ``e2`` (F, ..., 3) are the two Euler solutions of each rotation.  On each frame Blender
+    wraps both by whole turns towards the previous value and keeps the closer one
+    (``mat3_normalized_to_compatible_eulO``).  The choice only depends on the angles modulo a turn, so
+    the distances are computed once, the two-state choices are chained by doubling, and the chosen
+    angles are finally unwrapped by whole turns.
+    """
+
+    def dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        d = np.remainder(a - b + np.pi, _TWO_PI) - np.pi
+        return np.abs(d).sum(axis=-1)
+
+    n = e1.shape[0]
+    # Frame f's choice is a map g_f: {solution 1, solution 2} of frame f-1 -> solution of frame f.
+    # g[0] is a constant map (the first frame's choice); prefix compositions by doubling give every
+    # frame's choice in log2(F) vectorised steps.
+    first = np.zeros(e1.shape[1:-1], dtype=bool)
+    if previous is not None:
+        prev = np.broadcast_to(np.asarray(previous, float), e1.shape[1:])
+        first = dist(e1[0], prev) > dist(e2[0], prev)
+    g1 = np.empty(e1.shape[:-1], dtype=bool)  # choice when the previous frame chose solution 1
+    g1[0] = first
+    if n > 1:
+        g1[1:] = dist(e1[1:], e1[:-1]) > dist(e2[1:], e1[:-1])
+    if not g1.any():  # the usual case: solution 1 on every frame, no need to chain anything
+        return _unwrap(e1, previous)
+    g2 = np.empty_like(g1)  # ... chose solution 2
+    g2[0] = first
+    if n > 1:
+        g2[1:] = dist(e1[1:], e2[:-1]) > dist(e2[1:], e2[:-1])
+    shift = 1
+    while shift < n:
+        # compose g_f after the prefix ending at f - shift: h(s) = g_f(prefix(s))
+        a1, a2 = g1[:-shift], g2[:-shift]
+        b1, b2 = g1[shift:], g2[shift:]
+        n1 = np.where(a1, b2, b1)
+        n2 = np.where(a2, b2, b1)
+        g1[shift:], g2[shift:] = n1, n2
+        shift *= 2
+    choose2 = g1  # every prefix starts at frame 0's constant map, so g1 == g2 by now
+    return _unwrap(np.where(choose2[..., None], e2, e1), previous)
+
+
+def _unwrap(out: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+    """Angles shifted by whole turns along frames (axis 0) so that no step exceeds half a turn, the
+    first frame brought next to ``previous`` when given (Blender's ``compatible_eul``)."""
+    if previous is not None:
+        out = np.concatenate([np.broadcast_to(np.asarray(previous, float), out.shape[1:])[None], out])
+    step = np.diff(out, axis=0)
+    turns = np.rint(step / _TWO_PI)
+    if not turns.any():
+        return out[1:] if previous is not None else out
+    shift = np.concatenate([np.zeros((1,) + out.shape[1:]), np.cumsum(turns, axis=0)]) * _TWO_PI
+    out = out - shift
+    return out[1:] if previous is not None else out
+
+
+def _axis_angle_continuous(q: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+    """(F, ..., 4) axis-angles (angle, x, y, z) continuous along frames.
+
+    The axis keeps its direction from frame to frame (flipping the axis flips the angle's sign), an
+    undefined axis (no rotation) keeps the previous one, and the angle is unwrapped by whole turns.
+    """
+    if previous is not None:
+        prev = np.asarray(previous, float)
+        q = np.concatenate([np.broadcast_to(to_quaternions(prev, "AXIS_ANGLE"), q.shape[1:])[None], q])
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 0])
+    ok = s > 1e-12
+    if previous is not None:  # the previous value's own axis, even for a zero angle
+        p_axis = np.broadcast_to(prev[..., 1:], v.shape[1:])
+        p_norm = np.linalg.norm(p_axis, axis=-1, keepdims=True)
+        v = v.copy()
+        v[0] = np.where(p_norm > 0, p_axis / np.where(p_norm > 0, p_norm, 1.0), (0.0, 1.0, 0.0))
+        s = s.copy()
+        s[0] = 1.0
+        ok[0] = True
+        angle[0] = prev[..., 0]
+    axis = np.where(ok[..., None], v / np.where(ok, s, 1.0)[..., None], np.nan)
+    # undefined axes take the previous defined one (the next one before the first), else (0, 1, 0)
+    frame = np.arange(len(q)).reshape((-1,) + (1,) * (ok.ndim - 1))
+    last = np.maximum.accumulate(np.where(ok, frame, 0), axis=0)
+    nxt = np.flip(np.minimum.accumulate(np.flip(np.where(ok, frame, len(q) - 1), 0), axis=0), 0)
+    seen = np.maximum.accumulate(ok, axis=0)
+    axis = np.take_along_axis(axis, np.where(seen, last, nxt)[..., None], axis=0)
+    axis = np.where(np.isnan(axis), (0.0, 1.0, 0.0), axis)
+    flips = np.einsum("f...i,f...i->f...", axis[1:], axis[:-1]) < 0.0
+    sign = np.concatenate([np.ones((1,) + flips.shape[1:]), np.cumprod(np.where(flips, -1.0, 1.0), axis=0)])
+    axis = axis * sign[..., None]
+    angle = np.unwrap(angle * sign, period=_TWO_PI, axis=0)
+    if previous is not None:
+        axis, angle = axis[1:], angle[1:]
+    return np.concatenate([angle[..., None], axis], axis=-1)
+
+
+class _QuaternionMatrix:
+    """Lazy entries ``m[..., r, c]`` of the rotation matrices of unit quaternions (w, x, y, z)."""
+
+    def __init__(self, q: np.ndarray) -> None:
+        self.w, self.x, self.y, self.z = (np.ascontiguousarray(q[..., i]) for i in range(4))
+        self.shape = q.shape[:-1] + (3, 3)
+
+    def __getitem__(self, key) -> np.ndarray:
+        r, c = key[-2], key[-1]
+        w, x, y, z = self.w, self.x, self.y, self.z
+        if r == c:
+            a, b = [(y, z), (x, z), (x, y)][r]
+            return 1.0 - 2.0 * (a * a + b * b)
+        # off-diagonal: 2 (u v -+ w t) with t the remaining axis; + for (1,0), (0,2), (2,1)
+        axes = (x, y, z)
+        t = axes[3 - r - c]
+        sign = 1.0 if (r, c) in ((1, 0), (0, 2), (2, 1)) else -1.0
+        return 2.0 * (axes[r] * axes[c] + sign * w * t)
+
+
+def _euler_solutions(m, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """The two Euler triples (x, y, z) of rotation matrices ``m`` (..., 3, 3) in Blender ``mode``.
+
+    For extrinsic axes i, then j, then k (``R = R_k(γ) R_j(β) R_i(α)``) with s = +1 for an even
+    permutation of (x, y, z), -1 for an odd one: β = atan2(-s R[k,i], hypot(R[i,i], R[j,i])),
+    α = atan2(s R[k,j], R[k,k]), γ = atan2(s R[j,i], R[i,i]); the other solution is
+    (α + π, π - β, γ + π).  At gimbal lock γ = 0 and both solutions coincide, as in Blender.
+    """
+    i, j, k = _euler_axes(mode)
+    s = 1.0 if (j - i) % 3 == 1 else -1.0
+    cy = np.hypot(m[..., i, i], m[..., j, i])
+    beta = np.arctan2(-s * m[..., k, i], cy)
+    alpha = np.arctan2(s * m[..., k, j], m[..., k, k])
+    gamma = np.arctan2(s * m[..., j, i], m[..., i, i])
+    locked = cy <= 16.0 * np.finfo(np.float32).eps
+    if np.any(locked):
+        alpha[locked] = np.arctan2(-s * m[..., j, k], m[..., j, j])[locked]
+        gamma[locked] = 0.0
+    e1 = np.empty(beta.shape + (3,))
+    e1[..., i], e1[..., j], e1[..., k] = alpha, beta, gamma
+    # The other solution, not wrapped (the continuity step wraps); at gimbal lock it is the same
+    # rotation too, since only alpha -+ gamma matters there.
+    e2 = np.empty_like(e1)
+    e2[..., i], e2[..., j], e2[..., k] = alpha + np.pi, np.pi - beta, gamma + np.pi
+    return e1, e2
+
+
+def from_quaternions(q: np.ndarray, mode: str, previous: np.ndarray | None = None) -> np.ndarray:
+    """Rotation values in Blender ``mode`` from quaternions ``(..., 4)`` (w, x, y, z).
+
+    Axis 0 is frames: the result is continuous from frame to frame, and the first frame is continuous
+    with ``previous`` (the values just before, in ``mode``, shaped like one frame of the result) when it
+    is given.  Eulers are chosen and wrapped as Blender's compatible-Euler conversion does (no 360 degree
+    flips); quaternions are sign-continuous; axis-angles come from the sign-continuous quaternions.
+    A single rotation (``q`` of shape ``(4,)``) is also accepted.  Section III-B.
+    """
+    _check_mode(mode)
+    q = normalise_quaternions(q)
+    single = q.ndim == 1
+    if single:
+        q = q[None]
+        if previous is not None:
+            previous = np.asarray(previous, float)[None]
+    if mode == "QUATERNION":
+        prev_q = None if previous is None else normalise_quaternions(previous)
+        out = _quaternion_continuity(q, prev_q)
+    elif mode == "AXIS_ANGLE":
+        out = _axis_angle_continuous(q, previous)
+    else:
+        e1, e2 = _euler_solutions(_QuaternionMatrix(q), mode)
+        out = _euler_continuity(e1, e2, previous)
+    return out[0] if single else out
+
+
+__all__ = [
+    "EULER_MODES",
+    "ROTATION_MODES",
+    "from_quaternions",
+    "matrices_to_quaternions",
+    "normalise_quaternions",
+    "quaternion_multiply",
+    "quaternions_to_matrices",
+    "to_quaternions",
+]

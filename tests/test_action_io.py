@@ -1,0 +1,294 @@
+"""Reading and writing actions (Section III-B skeleton poses), on Blender 4.2 (legacy F-Curves) and 5.0
+(slotted, layered actions): a round trip through a new action reproduces every bone's matrices."""
+
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+import pytest
+from conftest import import_clip, reset_blender
+
+from anticipation_addon import compat
+from anticipation_addon.adapters.action_io import action_fcurves, read_pose_channels, write_action
+from anticipation_addon.adapters.armature import skeleton_from_armature
+from anticipation_addon.core import fk
+from anticipation_addon.core.rotations import to_quaternions
+
+ROUND_TRIP_TOL = 1e-5  # of the character's height
+
+
+def rest_height(skel) -> float:
+    pts = np.concatenate([skel.heads, skel.tails])
+    pts = pts @ skel.object_matrix[:3, :3].T + skel.object_matrix[:3, 3]
+    return float(np.ptp(pts[:, 2]))
+
+
+def evaluate(obj, frames, names) -> np.ndarray:
+    """(F, B, 4, 4) Blender's evaluated ``PoseBone.matrix`` of ``names`` on ``frames``."""
+    scene = bpy.context.scene
+    bones = obj.pose.bones
+    n = len(bones)
+    order = [bones.find(name) for name in names]
+    buf = np.empty(n * 16, dtype=np.float32)
+    out = np.empty((len(frames), len(names), 4, 4))
+    for k, f in enumerate(frames):
+        whole = math.floor(f)
+        scene.frame_set(int(whole), subframe=float(f - whole))
+        bones.foreach_get("matrix", buf)
+        out[k] = buf.reshape(n, 4, 4).transpose(0, 2, 1)[order]
+    return out
+
+
+def keys_snapshot(action, obj) -> dict[tuple[str, int], np.ndarray]:
+    """Every key (frame, value) of every F-Curve of ``action``."""
+    snap = {}
+    for fc in action_fcurves(action, obj):
+        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        snap[(fc.data_path, fc.array_index)] = co
+    return snap
+
+
+def assert_same_keys(before, after) -> None:
+    assert before.keys() == after.keys()
+    for key, co in before.items():
+        np.testing.assert_array_equal(after[key], co, err_msg=str(key))
+
+
+def position_error(a: np.ndarray, b: np.ndarray, height: float) -> float:
+    return float(np.abs(a[..., :3, 3] - b[..., :3, 3]).max() / height)
+
+
+def test_round_trip_reproduces_every_bone(clip_name):
+    """Read the clip's action, write it to a new action, assign it: every bone's matrix on every frame
+    matches the original within 1e-5 of the height; the original action's keys are untouched."""
+    obj = import_clip(clip_name)
+    original = obj.animation_data.action
+    skel = skeleton_from_armature(obj)
+    height = rest_height(skel)
+    before = keys_snapshot(original, obj)
+    pose, _ = read_pose_channels(obj)
+    assert len(pose) == len(before[next(iter(before))]) // 2  # one frame per key of the clip
+    reference = evaluate(obj, pose.frames, skel.names)
+    halves = pose.frames[:-1:max(1, len(pose) // 20)] + 0.5  # between keys: linear interpolation
+    reference_halves = evaluate(obj, halves, skel.names)
+
+    new = write_action(obj, "Anticipation round trip", pose, assign=True)
+    assert new.name == "Anticipation round trip"
+    assert new != original
+    assert obj.animation_data.action == new
+    if compat.HAS_SLOTTED_ACTIONS:
+        assert obj.animation_data.action_slot is not None
+        assert obj.animation_data.action_slot.target_id_type == "OBJECT"
+        assert len(new.layers) == 1 and len(new.layers[0].strips) == 1
+    curves = action_fcurves(new, obj)
+    assert curves, "the new action has no F-Curves for the object"
+    assert all(len(fc.keyframe_points) == len(pose) for fc in curves)
+    assert all(fc.group is not None and f'"{fc.group.name}"' in fc.data_path for fc in curves)
+    assert {fc.group.name for fc in curves} == set(skel.names)
+
+    replay = evaluate(obj, pose.frames, skel.names)
+    err = position_error(replay, reference, height)
+    axis_err = float(np.abs(replay[..., :3, :3] - reference[..., :3, :3]).max())
+    print(f"\n{clip_name}: round trip max position error {err:.2e} of height, axis error {axis_err:.2e}")
+    assert err < ROUND_TRIP_TOL
+    assert axis_err < ROUND_TRIP_TOL * 10
+    assert position_error(evaluate(obj, halves, skel.names), reference_halves, height) < ROUND_TRIP_TOL
+    assert_same_keys(before, keys_snapshot(original, obj))
+    assert original.name in bpy.data.actions
+
+
+def test_missing_channels_are_reported_and_use_the_current_value():
+    """A bone whose rotation keys are deleted (in a copy of the action) is reported, reads with the
+    pose bone's current rotation, and FK still matches Blender evaluating that copy."""
+    obj = import_clip("cmu_02_01_walk")
+    original = obj.animation_data.action
+    before = keys_snapshot(original, obj)
+    _, missing_before = read_pose_channels(obj)
+    bone = "LeftForeArm"
+    assert "rotation" not in missing_before.get(bone, [])
+    # connected bones never report their (ignored) location
+    skel = skeleton_from_armature(obj)
+    for i in np.flatnonzero(skel.connected):
+        assert "location" not in missing_before.get(skel.names[i], [])
+
+    broken = original.copy()
+    broken.name = "walk without forearm rotation"
+    if compat.is_layered(broken):
+        curves = compat.channelbag_for_slot(broken, compat.object_slot(broken, obj)).fcurves
+    else:
+        curves = broken.fcurves
+    doomed = [fc for fc in curves if fc.data_path == f'pose.bones["{bone}"].rotation_euler']
+    assert len(doomed) == 3
+    for fc in doomed:
+        curves.remove(fc)
+    obj.pose.bones[bone].rotation_euler = (0.4, -0.3, 0.2)
+
+    frames = np.arange(1, 344, 17, dtype=float)
+    pose, missing = read_pose_channels(obj, action=broken, frames=frames)
+    assert "rotation" in missing[bone]
+    assert {b for b, ch in missing.items() if "rotation" in ch} == {bone}
+    expected = to_quaternions(np.array([0.4, -0.3, 0.2]), obj.pose.bones[bone].rotation_mode)
+    i = skel.index(bone)
+    assert np.all(np.abs(np.abs(pose.rotation[:, i] @ expected) - 1.0) < 1e-6)
+
+    compat.assign_action(obj, broken)
+    theirs = evaluate(obj, frames, skel.names)
+    assert position_error(fk.pose_matrices(skel, pose), theirs, rest_height(skel)) < 1e-4
+    assert_same_keys(before, keys_snapshot(original, obj))
+
+
+def test_reading_between_keys_matches_blender():
+    """Fractional frames are interpolated as Blender does."""
+    obj = import_clip("eyesjapan_walk-03-sneak-yokoyama")
+    skel = skeleton_from_armature(obj)
+    frames = np.array([1.5, 10.25, 200.75, 741.5])
+    pose, _ = read_pose_channels(obj, frames=frames)
+    theirs = evaluate(obj, frames, skel.names)
+    assert position_error(fk.pose_matrices(skel, pose), theirs, rest_height(skel)) < 1e-4
+
+
+def _quaternion_rig():
+    """An armature with QUATERNION, AXIS_ANGLE and Euler bones keyed by hand on a few frames (Bezier)."""
+    reset_blender()
+    arm = bpy.data.armatures.new("QuatRig")
+    obj = bpy.data.objects.new("QuatRig", arm)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    spec = [("hips", None, (0, 0, 1), (0, 0, 1.2), False),
+            ("spine", "hips", (0, 0, 1.2), (0, 0.1, 1.6), True),
+            ("arm", "spine", (0.2, 0.1, 1.5), (0.6, 0.1, 1.5), False),
+            ("hand", "arm", (0.6, 0.1, 1.5), (0.8, 0.1, 1.45), True)]
+    for name, parent, head, tail, connect in spec:
+        eb = arm.edit_bones.new(name)
+        eb.head, eb.tail = head, tail
+        if parent:
+            eb.parent = arm.edit_bones[parent]
+        eb.use_connect = connect
+    bpy.ops.object.mode_set(mode="OBJECT")
+    modes = {"hips": "QUATERNION", "spine": "AXIS_ANGLE", "arm": "QUATERNION", "hand": "YZX"}
+    rng = np.random.default_rng(3)
+    for name, mode in modes.items():
+        obj.pose.bones[name].rotation_mode = mode
+    prop = {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}
+    for frame in (1, 8, 20):
+        for name, mode in modes.items():
+            pb = obj.pose.bones[name]
+            if mode == "QUATERNION":
+                pb.rotation_quaternion = rng.normal(size=4)
+            elif mode == "AXIS_ANGLE":
+                pb.rotation_axis_angle = np.concatenate([[rng.uniform(-2, 2)], rng.normal(size=3)])
+            else:
+                pb.rotation_euler = rng.uniform(-2, 2, size=3)
+            pb.keyframe_insert(prop.get(mode, "rotation_euler"), frame=frame)
+            pb.scale = rng.uniform(0.8, 1.2, size=3)
+            pb.keyframe_insert("scale", frame=frame)
+            if not pb.bone.use_connect:
+                pb.location = rng.normal(scale=0.1, size=3)
+                pb.keyframe_insert("location", frame=frame)
+    return obj
+
+
+def test_quaternion_and_axis_angle_rig_round_trips():
+    obj = _quaternion_rig()
+    original = obj.animation_data.action
+    before = keys_snapshot(original, obj)
+    skel = skeleton_from_armature(obj)
+    pose, missing = read_pose_channels(obj)
+    np.testing.assert_array_equal(pose.frames, np.arange(1, 21))
+    assert missing == {}
+    reference = evaluate(obj, pose.frames, skel.names)
+    # frames between the hand-made keys are Bezier-interpolated: FK of what we read matches Blender
+    assert position_error(fk.pose_matrices(skel, pose), reference, rest_height(skel)) < 1e-4
+
+    new = write_action(obj, "quat round trip", pose, assign=True)
+    paths = {fc.data_path.rsplit(".", 1)[1] for fc in action_fcurves(new, obj)}
+    assert {"rotation_quaternion", "rotation_axis_angle", "rotation_euler", "location", "scale"} <= paths
+    replay = evaluate(obj, pose.frames, skel.names)
+    assert position_error(replay, reference, rest_height(skel)) < ROUND_TRIP_TOL
+    assert np.abs(replay[..., :3, :3] - reference[..., :3, :3]).max() < ROUND_TRIP_TOL * 10
+    assert_same_keys(before, keys_snapshot(original, obj))
+
+
+def _keyed_metarig():
+    """Rigify's human meta-rig (bundled with Blender) with a few bones keyed by hand (Bezier keys)."""
+    import addon_utils
+
+    reset_blender()
+    try:
+        addon_utils.enable("rigify", default_set=True)
+        bpy.ops.object.armature_human_metarig_add()
+    except (RuntimeError, AttributeError) as exc:  # pragma: no cover - Blender without Rigify
+        pytest.skip(f"Rigify meta-rig not available: {exc}")
+    obj = bpy.context.object
+    rng = np.random.default_rng(11)
+    keyed = ["spine", "spine.003", "upper_arm.L", "forearm.L", "thigh.R", "shin.R", "heel.02.L"]
+    for frame in (1, 12, 24):
+        for name in keyed:
+            pb = obj.pose.bones[name]
+            if pb.rotation_mode == "QUATERNION":
+                pb.rotation_quaternion = np.concatenate([[1.0], rng.normal(scale=0.4, size=3)])
+                pb.keyframe_insert("rotation_quaternion", frame=frame)
+            else:
+                pb.rotation_euler = rng.uniform(-0.8, 0.8, size=3)
+                pb.keyframe_insert("rotation_euler", frame=frame)
+        root = obj.pose.bones["spine"]
+        root.location = rng.normal(scale=0.05, size=3)
+        root.keyframe_insert("location", frame=frame)
+    return obj, keyed
+
+
+def test_rigify_metarig_reads_and_round_trips():
+    """A real quaternion rig (159 bones, connected chains): FK of what we read matches Blender between
+    the hand-made keys, unkeyed bones are reported and use their pose, and the round trip holds."""
+    obj, keyed = _keyed_metarig()
+    skel = skeleton_from_armature(obj)
+    original = obj.animation_data.action
+    before = keys_snapshot(original, obj)
+    pose, missing = read_pose_channels(obj)
+    np.testing.assert_array_equal(pose.frames, np.arange(1, 25))
+    assert not any("rotation" in missing.get(b, []) for b in keyed)
+    assert "rotation" in missing["hand.R"]
+    height = rest_height(skel)
+    reference = evaluate(obj, pose.frames, skel.names)
+    assert position_error(fk.pose_matrices(skel, pose), reference, height) < 1e-4
+    write_action(obj, "metarig round trip", pose, assign=True)
+    replay = evaluate(obj, pose.frames, skel.names)
+    assert position_error(replay, reference, height) < ROUND_TRIP_TOL
+    assert_same_keys(before, keys_snapshot(original, obj))
+
+
+def test_write_a_subset_without_assigning():
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    original = obj.animation_data.action
+    pose, _ = read_pose_channels(obj, frames=np.arange(1, 50, dtype=float))
+    bones = ["Hips", "LeftHip", "LeftKnee"]
+    new = write_action(obj, "three bones", pose, bones=bones)
+    assert obj.animation_data.action == original
+    groups = {fc.group.name for fc in action_fcurves(new, obj)}
+    assert groups == set(bones)
+    # a second write with the same name makes another action, never overwrites the first
+    other = write_action(obj, "three bones", pose, bones=bones[:1])
+    assert other != new and other.name != new.name
+    assert {fc.group.name for fc in action_fcurves(new, obj)} == set(bones)
+    with pytest.raises(ValueError, match="NoSuchBone"):
+        write_action(obj, "bad", pose, bones=["NoSuchBone"])
+
+
+def test_bad_input_gives_clear_errors():
+    reset_blender()
+    arm = bpy.data.armatures.new("NoAction")
+    obj = bpy.data.objects.new("NoAction", arm)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    arm.edit_bones.new("b").tail = (0, 0, 1)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    with pytest.raises(ValueError, match="no action"):
+        read_pose_channels(obj)
+    empty = bpy.data.objects.new("Empty", None)
+    with pytest.raises(ValueError, match="not an armature"):
+        read_pose_channels(empty)

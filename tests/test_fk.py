@@ -1,0 +1,343 @@
+"""Rotations and forward kinematics (Section III-B) against Blender's own evaluated pose bones."""
+
+from __future__ import annotations
+
+import math
+
+import bpy
+import mathutils
+import numpy as np
+import pytest
+from conftest import import_clip, reset_blender
+
+from anticipation_addon.adapters.action_io import read_pose_channels
+from anticipation_addon.adapters.armature import skeleton_from_armature
+from anticipation_addon.core import fk
+from anticipation_addon.core.rotations import (
+    from_quaternions,
+    quaternions_to_matrices,
+    to_quaternions,
+)
+from anticipation_addon.core.skeleton import EULER_MODES, PoseChannels, Skeleton
+
+FK_TOL = 1e-4  # of the character's height
+
+
+def rest_height(skel: Skeleton) -> float:
+    """Vertical extent of the rest heads and tails (world Z), in Blender units."""
+    pts = np.concatenate([skel.heads, skel.tails])
+    pts = pts @ skel.object_matrix[:3, :3].T + skel.object_matrix[:3, 3]
+    return float(np.ptp(pts[:, 2]))
+
+
+def blender_pose(obj, frames, names, world: bool = False):
+    """Blender's evaluated (F, B, 4, 4) pose matrices (or world matrices), (F, B, 3) heads and tails."""
+    scene = bpy.context.scene
+    bones = obj.pose.bones
+    n = len(bones)
+    order = [bones.find(name) for name in names]
+    buf = np.empty(n * 16, dtype=np.float32)
+    hbuf = np.empty(n * 3, dtype=np.float32)
+    mats = np.empty((len(frames), len(names), 4, 4))
+    heads = np.empty((len(frames), len(names), 3))
+    tails = np.empty_like(heads)
+    for k, f in enumerate(frames):
+        whole = math.floor(f)
+        scene.frame_set(int(whole), subframe=float(f - whole))
+        bones.foreach_get("matrix", buf)
+        mats[k] = buf.reshape(n, 4, 4).transpose(0, 2, 1)[order]
+        bones.foreach_get("head", hbuf)
+        heads[k] = hbuf.reshape(n, 3)[order]
+        bones.foreach_get("tail", hbuf)
+        tails[k] = hbuf.reshape(n, 3)[order]
+        if world:
+            om = np.array(obj.matrix_world)
+            mats[k] = om @ mats[k]
+            heads[k] = heads[k] @ om[:3, :3].T + om[:3, 3]
+            tails[k] = tails[k] @ om[:3, :3].T + om[:3, 3]
+    return mats, heads, tails
+
+
+def matrix_errors(ours: np.ndarray, theirs: np.ndarray, height: float) -> tuple[float, float]:
+    """(max position error / height, max error of the 3x3 part)."""
+    pos = np.abs(ours[..., :3, 3] - theirs[..., :3, 3]).max() / height
+    rot = np.abs(ours[..., :3, :3] - theirs[..., :3, :3]).max()
+    return float(pos), float(rot)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Rotations
+
+
+def _same_rotation(q1: np.ndarray, q2: np.ndarray, tol: float = 1e-6) -> bool:
+    return bool(np.all(np.abs(np.abs(np.sum(q1 * q2, axis=-1)) - 1.0) < tol))
+
+
+@pytest.mark.parametrize("mode", EULER_MODES)
+def test_euler_to_quaternion_matches_blender(mode):
+    rng = np.random.default_rng(1)
+    eulers = rng.uniform(-4.0, 4.0, size=(50, 3))
+    ours = to_quaternions(eulers, mode)
+    theirs = np.array([tuple(mathutils.Euler(e, mode).to_quaternion()) for e in eulers])
+    assert _same_rotation(ours, theirs)
+    # and back: the Euler values we produce give Blender the same rotation
+    back = from_quaternions(ours, mode)
+    again = np.array([tuple(mathutils.Euler(e, mode).to_quaternion()) for e in back])
+    assert _same_rotation(again, theirs)
+
+
+@pytest.mark.parametrize("mode", EULER_MODES)
+def test_euler_conversions_agree_with_scipy_and_survive_gimbal_lock(mode):
+    """Closed forms checked against scipy; the middle angle at +-90 degrees (gimbal lock) still gives
+    Euler values Blender turns into the same rotation."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    eulers = rng.uniform(-3.0, 3.0, size=(30, 3))
+    middle = "XYZ".index(mode[1])
+    eulers[:10, middle] = np.pi / 2
+    eulers[10:20, middle] = -np.pi / 2
+    axes = ["XYZ".index(c) for c in mode]
+    xyzw = Rotation.from_euler(mode.lower(), eulers[:, axes]).as_quat()
+    ours = to_quaternions(eulers, mode)
+    np.testing.assert_allclose(np.abs(np.sum(ours * np.roll(xyzw, 1, axis=1), axis=1)), 1.0, atol=1e-12)
+    back = from_quaternions(to_quaternions(eulers, mode), mode)
+    blender = np.array([np.array(mathutils.Euler(e, mode).to_matrix()) for e in back])
+    np.testing.assert_allclose(blender, Rotation.from_euler(mode.lower(), eulers[:, axes]).as_matrix(),
+                               atol=1e-6)
+
+
+def test_axis_angle_and_quaternion_modes_match_blender():
+    rng = np.random.default_rng(2)
+    aa = np.concatenate([rng.uniform(-7, 7, (40, 1)), rng.normal(size=(40, 3))], axis=1)
+    ours = to_quaternions(aa, "AXIS_ANGLE")
+    theirs = np.array([tuple(mathutils.Quaternion(v[1:], v[0])) for v in aa])
+    assert _same_rotation(ours, theirs)
+    back = from_quaternions(ours, "AXIS_ANGLE")
+    assert _same_rotation(to_quaternions(back, "AXIS_ANGLE"), ours)
+    # un-normalised quaternions are normalised, as Blender does before use
+    raw = rng.normal(size=(40, 4)) * 3.0
+    mats = quaternions_to_matrices(raw)
+    blender = np.array([np.array(mathutils.Quaternion(q).normalized().to_matrix()) for q in raw])
+    np.testing.assert_allclose(mats, blender, atol=1e-6)
+    # a zero axis is no rotation; a zero quaternion is what Blender makes of it (half turn about X)
+    np.testing.assert_allclose(to_quaternions(np.array([1.3, 0, 0, 0]), "AXIS_ANGLE"), [1, 0, 0, 0])
+    np.testing.assert_allclose(quaternions_to_matrices(np.zeros(4)), np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", EULER_MODES + ("QUATERNION", "AXIS_ANGLE"))
+def test_from_quaternions_is_continuous_frame_to_frame(mode):
+    """Two full turns about a tilted axis: no 360 degree jumps, no quaternion sign flips."""
+    t = np.linspace(0.0, 4.0 * np.pi, 400)
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    q = np.concatenate([np.cos(t / 2)[:, None], np.sin(t / 2)[:, None] * axis], axis=1)
+    q[1::2] *= -1.0  # the same rotations with alternating signs, as a careless source would give
+    values = from_quaternions(q, mode)
+    assert _same_rotation(to_quaternions(values, mode), q)
+    step = np.abs(np.diff(values, axis=0)).max()
+    assert step < 0.2, f"{mode}: a frame-to-frame jump of {step:.2f}"
+    if mode in EULER_MODES:
+        # the second turn keeps counting: the angles are not wrapped back into (-pi, pi]
+        assert np.ptp(values) > 2.0 * np.pi
+        # continuity with a previous value one turn away
+        prev = values[0] + np.array([2 * np.pi, 0.0, 0.0])
+        shifted = from_quaternions(q[:5], mode, previous=prev)
+        np.testing.assert_allclose(shifted[0], prev, atol=0.05)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Forward kinematics on the real clips
+
+
+def test_fk_matches_blender_on_every_frame(clip_name):
+    """Every bone on every frame: Blender's ``frame_set`` + ``pose.bones[...].matrix`` within 1e-4 of
+    the height (positions), heads and tails too, and the local ``matrix_basis``."""
+    obj = import_clip(clip_name)
+    skel = skeleton_from_armature(obj)
+    pose, _ = read_pose_channels(obj)
+    height = rest_height(skel)
+    ours = fk.pose_matrices(skel, pose)
+    theirs, heads, tails = blender_pose(obj, pose.frames, skel.names)
+    pos, rot = matrix_errors(ours, theirs, height)
+    our_heads, our_tails = fk.heads_tails(ours, skel)
+    ht = max(np.abs(our_heads - heads).max(), np.abs(our_tails - tails).max()) / height
+    print(f"\n{clip_name}: {len(pose)} frames, {len(skel)} bones, max position error {pos:.2e} of height, "
+          f"axis error {rot:.2e}, head/tail error {ht:.2e}")
+    assert pos < FK_TOL and ht < FK_TOL
+    assert rot < FK_TOL
+    # world = object matrix (identity for a fresh import) @ pose
+    np.testing.assert_allclose(fk.world_matrices(skel, pose), skel.object_matrix @ ours, atol=1e-9 * height)
+    # matrix_basis of the last evaluated frame
+    n = len(obj.pose.bones)
+    buf = np.empty(n * 16, dtype=np.float32)
+    obj.pose.bones.foreach_get("matrix_basis", buf)
+    order = [obj.pose.bones.find(nm) for nm in skel.names]
+    basis = buf.reshape(n, 4, 4).transpose(0, 2, 1)[order]
+    ours_basis = fk.basis_matrices(skel, pose)[-1]
+    assert np.abs(ours_basis[:, :3, 3] - basis[:, :3, 3]).max() < FK_TOL * height
+    assert np.abs(ours_basis[:, :3, :3] - basis[:, :3, :3]).max() < FK_TOL
+
+
+def test_world_matrices_with_scaled_rotated_moved_object():
+    """Non-uniform object scale (1, 2, 0.5), rotated and far from the origin: world matrices match."""
+    obj = import_clip("cmu_02_01_walk")
+    obj.location = (120.0, -45.0, 8.0)
+    obj.rotation_euler = (0.3, -0.7, 2.1)
+    obj.scale = (1.0, 2.0, 0.5)
+    bpy.context.view_layer.update()
+    skel = skeleton_from_armature(obj)
+    assert not np.allclose(skel.object_matrix, np.eye(4))
+    pose, _ = read_pose_channels(obj)
+    ours = fk.world_matrices(skel, pose)
+    theirs, heads, tails = blender_pose(obj, pose.frames, skel.names, world=True)
+    height = rest_height(skel)
+    pos, rot = matrix_errors(ours, theirs, height)
+    assert pos < FK_TOL
+    assert rot < FK_TOL * 2.0  # axes carry the object's scale of up to 2
+    our_heads, our_tails = fk.heads_tails(ours, skel)
+    assert np.abs(our_heads - heads).max() < FK_TOL * height
+    assert np.abs(our_tails - tails).max() < FK_TOL * height
+
+
+@pytest.mark.parametrize("clip", ["cmu_02_01_walk", "eyesjapan_fighting-31-syotei-yokoyama"])
+def test_inverse_fk_recovers_the_channels(clip):
+    """channels_from_pose_matrices(pose_matrices(channels)) gives back the channels and the matrices."""
+    obj = import_clip(clip)
+    skel = skeleton_from_armature(obj)
+    pose, _ = read_pose_channels(obj)
+    mats = fk.pose_matrices(skel, pose)
+    back = fk.channels_from_pose_matrices(skel, mats, pose.frames)
+    height = rest_height(skel)
+    free = ~skel.connected
+    np.testing.assert_allclose(back.location[:, free], pose.location[:, free], atol=1e-7 * height)
+    np.testing.assert_allclose(back.scale, pose.scale, atol=1e-7)
+    assert _same_rotation(back.rotation, pose.rotation, tol=1e-8)
+    again = fk.pose_matrices(skel, back)
+    assert matrix_errors(again, mats, height)[0] < 1e-8
+
+
+# ---------------------------------------------------------------------------------------------------
+# Every inheritance option, checked on an armature built here
+
+
+#: name, parent, rotation mode, use_connect, use_inherit_rotation, inherit_scale, use_local_location
+_RIG = [
+    ("root", None, "QUATERNION", False, True, "FULL", True),
+    ("spine", "root", "XYZ", False, True, "FULL", True),
+    ("chest", "spine", "ZXY", True, True, "FULL", True),  # connected: its location is ignored
+    ("no_scale", "chest", "YZX", False, True, "NONE", True),
+    ("average", "no_scale", "AXIS_ANGLE", False, True, "AVERAGE", True),
+    ("aligned", "average", "XZY", False, True, "ALIGNED", True),
+    ("fix_shear", "aligned", "ZYX", False, True, "FIX_SHEAR", True),
+    ("legacy", "fix_shear", "YXZ", False, True, "NONE_LEGACY", True),
+    ("world_loc", "legacy", "XYZ", False, True, "FULL", False),
+    ("hinge", "world_loc", "QUATERNION", False, False, "FULL", True),
+    ("hinge_fix", "hinge", "ZXY", False, False, "FIX_SHEAR", True),
+    ("hinge_aligned", "hinge_fix", "AXIS_ANGLE", False, False, "ALIGNED", True),
+    ("hinge_none", "hinge_aligned", "ZYX", False, False, "NONE", False),
+    ("leaf", "hinge_none", "XYZ", True, True, "FULL", True),
+    # the same options directly under a sheared parent (non-uniform scale then a rotation)
+    ("s_none", "chest", "ZYX", False, True, "NONE", True),
+    ("s_average", "chest", "ZYX", False, True, "AVERAGE", False),
+    ("s_aligned", "chest", "ZYX", False, True, "ALIGNED", True),
+    ("s_fix", "chest", "ZYX", False, True, "FIX_SHEAR", True),
+    ("s_legacy", "chest", "ZYX", False, True, "NONE_LEGACY", True),
+    ("s_hinge", "chest", "ZYX", False, False, "FULL", True),
+    ("s_hinge_avg", "chest", "QUATERNION", False, False, "AVERAGE", True),
+    ("root2", None, "ZXY", False, True, "FULL", False),  # a second root without local location
+]
+
+
+def _build_rig(rng):
+    reset_blender()
+    arm = bpy.data.armatures.new("Options")
+    obj = bpy.data.objects.new("Options", arm)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.location = (3.0, -2.0, 1.0)
+    obj.rotation_euler = (0.2, 0.4, -0.9)
+    obj.scale = (1.0, 2.0, 0.5)
+    bpy.ops.object.mode_set(mode="EDIT")
+    for name, parent, _m, connect, inherit, scale_mode, local in _RIG:
+        eb = arm.edit_bones.new(name)
+        start = np.array(arm.edit_bones[parent].tail) if parent else rng.normal(size=3)
+        eb.head = start if connect else start + rng.normal(scale=0.3, size=3)
+        eb.tail = np.array(eb.head) + rng.normal(size=3)
+        eb.roll = rng.uniform(-3, 3)
+        if parent:
+            eb.parent = arm.edit_bones[parent]
+        eb.use_connect = connect
+        eb.use_inherit_rotation = inherit
+        eb.inherit_scale = scale_mode
+        eb.use_local_location = local
+    bpy.ops.object.mode_set(mode="OBJECT")
+    for name, _p, mode, *_ in _RIG:
+        obj.pose.bones[name].rotation_mode = mode
+    return obj
+
+
+def _random_pose(obj, rng) -> None:
+    for pb in obj.pose.bones:
+        pb.location = rng.normal(scale=0.3, size=3)
+        pb.scale = rng.uniform(0.6, 1.6, size=3)
+        if pb.rotation_mode == "QUATERNION":
+            pb.rotation_quaternion = rng.normal(size=4) * 2.0  # un-normalised on purpose
+        elif pb.rotation_mode == "AXIS_ANGLE":
+            pb.rotation_axis_angle = np.concatenate([[rng.uniform(-4, 4)], rng.normal(size=3)])
+        else:
+            pb.rotation_euler = rng.uniform(-3, 3, size=3)
+    bpy.context.view_layer.update()
+
+
+def _current_channels(obj, skel: Skeleton, frame: float) -> PoseChannels:
+    pose = PoseChannels.rest_pose(len(skel), np.array([frame]))
+    for i, name in enumerate(skel.names):
+        pb = obj.pose.bones[name]
+        pose.location[0, i] = pb.location
+        pose.scale[0, i] = pb.scale
+        mode = pb.rotation_mode
+        value = {"QUATERNION": pb.rotation_quaternion, "AXIS_ANGLE": pb.rotation_axis_angle}.get(
+            mode, pb.rotation_euler)
+        pose.rotation[0, i] = to_quaternions(np.array(value), mode)
+    return pose
+
+
+def test_every_inheritance_option_matches_blender():
+    """Hinge bones, all six inherit_scale modes (also under a sheared parent), no local location,
+    connected bones, every rotation mode, non-uniform pose scales, a scaled rotated object."""
+    rng = np.random.default_rng(7)
+    obj = _build_rig(rng)
+    skel = skeleton_from_armature(obj)
+    assert set(skel.inherit_scale) == set(fk.INHERIT_SCALE_MODES)
+    height = rest_height(skel)
+    for trial in range(6):
+        _random_pose(obj, rng)
+        pose = _current_channels(obj, skel, 1.0)
+        theirs, _, _ = blender_pose(obj, [1.0], skel.names)
+        ours = fk.pose_matrices(skel, pose)
+        for i, name in enumerate(skel.names):
+            pos, rot = matrix_errors(ours[:, i], theirs[:, i], height)
+            assert pos < FK_TOL and rot < FK_TOL * 4, f"trial {trial}, bone {name}: {pos:.2e} {rot:.2e}"
+        world = fk.world_matrices(skel, pose)
+        np.testing.assert_allclose(world, np.array(obj.matrix_world) @ theirs, atol=FK_TOL * height * 4)
+        # inverse FK of Blender's matrices gives channels that reproduce them
+        back = fk.channels_from_pose_matrices(skel, theirs, [1.0])
+        again = fk.pose_matrices(skel, back)
+        pos, rot = matrix_errors(again, theirs, height)
+        assert pos < FK_TOL and rot < FK_TOL * 4, f"trial {trial}: inverse {pos:.2e} {rot:.2e}"
+
+
+def test_unknown_inheritance_mode_is_refused_by_name():
+    obj = import_clip("cmu_02_01_walk")
+    skel = skeleton_from_armature(obj)
+    skel.inherit_scale[5] = "SOMETHING_NEW"
+    pose = PoseChannels.rest_pose(len(skel), np.arange(3.0))
+    with pytest.raises(NotImplementedError, match=skel.names[5]):
+        fk.pose_matrices(skel, pose)
+
+
+def test_pose_of_the_wrong_size_is_refused():
+    obj = import_clip("cmu_02_01_walk")
+    skel = skeleton_from_armature(obj)
+    with pytest.raises(ValueError, match="expected"):
+        fk.pose_matrices(skel, PoseChannels.rest_pose(len(skel) - 1, np.arange(3.0)))

@@ -1,0 +1,185 @@
+"""Benchmarks of Anticipation against Blender's own code on real mocap (`make bench`).
+
+Usage: ``.venv/bin/python tools/bench.py [--only NAME ...] [--clip CLIP] [--list]``.
+
+Sections (each a function registered with :func:`section`; add more the same way):
+
+- ``fk``: forward kinematics (Section III-B skeleton) of every bone on every frame of a clip:
+  Blender's own per-frame evaluation (``scene.frame_set`` + reading every pose bone's matrix with
+  ``foreach_get``) against :func:`anticipation_addon.core.fk.world_matrices` on the same frames.
+- ``write``: a new action with one key per frame per channel of every bone:
+  ``bpy_extras.anim_utils.bake_action`` against :func:`anticipation_addon.adapters.action_io.write_action`.
+
+Each timing is the best of a few runs.  The clips are read from ``../shared/mocap`` (or
+``$ANTICIPATION_MOCAP``); when that folder is absent the script says so and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+MOCAP_DIR = Path(os.environ.get("ANTICIPATION_MOCAP", ROOT.parent / "shared" / "mocap"))
+DEFAULT_CLIP = "cmu_02_01_walk"
+
+#: name -> (function(clip path) -> None, one-line description), in registration order.
+SECTIONS: dict[str, tuple[Callable[[Path], None], str]] = {}
+
+
+def section(name: str, description: str):
+    """Register a benchmark section under ``name``."""
+
+    def register(func: Callable[[Path], None]) -> Callable[[Path], None]:
+        SECTIONS[name] = (func, description)
+        return func
+
+    return register
+
+
+def best_of(func: Callable[[], object], repeat: int) -> tuple[float, object]:
+    """(best wall time in seconds, last result) of ``repeat`` calls of ``func``."""
+    best, result = float("inf"), None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        result = func()
+        best = min(best, time.perf_counter() - start)
+    return best, result
+
+
+def compare(theirs: Callable[[], object], ours: Callable[[], object], rounds: int, ours_repeat: int
+            ) -> tuple[float, float]:
+    """Best times of ``theirs`` and ``ours``, measured in alternation so that a busy machine (the
+    workers share 2 cores) slows both alike; ``ours`` runs ``ours_repeat`` times per round."""
+    best_theirs = best_ours = float("inf")
+    for _ in range(rounds):
+        best_theirs = min(best_theirs, best_of(theirs, 1)[0])
+        best_ours = min(best_ours, best_of(ours, ours_repeat)[0])
+    return best_theirs, best_ours
+
+
+def load_clip(path: Path):
+    """A fresh scene with the clip imported by Blender's BVH importer; returns the armature object."""
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_anim.bvh(filepath=str(path), update_scene_fps=True, update_scene_duration=True)
+    obj = bpy.context.object
+    if obj is None or obj.type != "ARMATURE":
+        raise RuntimeError(f"importing {path} gave no armature")
+    return obj
+
+
+def ratio_line(label: str, theirs_name: str, theirs: float, ours: float, what: str) -> str:
+    return (f"{label}: {theirs_name} {theirs:.4g} s, ours {ours:.4g} s, ratio {theirs / ours:.0f}x "
+            f"({what})")
+
+
+@section("fk", "forward kinematics of every bone on every frame vs frame_set + pose bone matrices")
+def bench_fk(path: Path) -> None:
+    import bpy
+    import numpy as np
+
+    from anticipation_addon.adapters.action_io import read_pose_channels
+    from anticipation_addon.adapters.armature import skeleton_from_armature
+    from anticipation_addon.core.fk import world_matrices
+
+    obj = load_clip(path)
+    skel = skeleton_from_armature(obj)
+    pose, _ = read_pose_channels(obj)
+    frames = [int(f) for f in pose.frames]
+    scene = bpy.context.scene
+    bones = obj.pose.bones
+    buf = np.empty(len(bones) * 16, dtype=np.float32)
+
+    def blender() -> None:
+        for f in frames:
+            scene.frame_set(f)
+            bones.foreach_get("matrix", buf)
+
+    mats = world_matrices(skel, pose)
+    assert mats.shape == (len(frames), len(skel), 4, 4)
+    theirs, ours = compare(blender, lambda: world_matrices(skel, pose), 5, 10)
+    what = f"{len(frames)} frames, {len(skel)} bones"
+    print(ratio_line("FK", "blender", theirs, ours, what))
+    theirs_again, both = compare(blender, lambda: world_matrices(skel, read_pose_channels(obj)[0]), 3, 3)
+    print(ratio_line("FK including reading the action", "blender", theirs_again, both, what))
+
+
+@section("write", "a new action of every bone on every frame vs bpy_extras.anim_utils.bake_action")
+def bench_write(path: Path) -> None:
+    import bpy
+    from bpy_extras.anim_utils import bake_action
+
+    from anticipation_addon import compat
+    from anticipation_addon.adapters.action_io import action_fcurves, read_pose_channels, write_action
+
+    obj = load_clip(path)
+    original = obj.animation_data.action
+    pose, _ = read_pose_channels(obj)
+    frames = [int(f) for f in pose.frames]
+    options = compat.bake_options(do_pose=True, do_visual_keying=True, do_location=True, do_rotation=True,
+                                  do_scale=True)
+
+    made: list = []
+
+    def blender() -> None:
+        compat.assign_action(obj, original)
+        made.append(bake_action(obj, action=None, frames=frames, bake_options=options))
+
+    def ours() -> None:
+        made.append(write_action(obj, "bench", pose))
+
+    def ours_with_reading() -> None:
+        compat.assign_action(obj, original)
+        made.append(write_action(obj, "bench", read_pose_channels(obj)[0]))
+
+    blender()
+    baked_curves = len(action_fcurves(made[-1], obj))
+    ours()
+    our_curves = len(action_fcurves(made[-1], obj))
+    theirs_t, ours_t = compare(blender, ours, 3, 3)
+    theirs_again, both_t = compare(blender, ours_with_reading, 2, 2)
+    theirs_t = min(theirs_t, theirs_again)
+    compat.assign_action(obj, original)
+    for action in made:
+        bpy.data.actions.remove(action)
+    what = (f"{len(frames)} frames, {len(pose.rotation[0])} bones, {our_curves} F-Curves ours, "
+            f"{baked_curves} baked")
+    print(ratio_line("write", "bake_action", theirs_t, ours_t, what))
+    print(ratio_line("write including reading the action", "bake_action", theirs_t, both_t, what))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", action="append", choices=sorted(SECTIONS), metavar="NAME",
+                        help=f"run only this section (repeatable): {', '.join(SECTIONS)}")
+    parser.add_argument("--clip", default=DEFAULT_CLIP,
+                        help=f"clip name in the mocap folder (default {DEFAULT_CLIP})")
+    parser.add_argument("--list", action="store_true", help="list the sections and exit")
+    args = parser.parse_args(argv)
+    if args.list:
+        for name, (_func, description) in SECTIONS.items():
+            print(f"{name}: {description}")
+        return 0
+    path = MOCAP_DIR / f"{args.clip}.bvh"
+    if not path.exists():
+        print(f"bench: no mocap clip at {path} (the shared/mocap folder beside the project); nothing to run")
+        return 0
+    import bpy
+
+    print(f"bench: Blender {bpy.app.version_string}, clip {args.clip}")
+    for name in args.only or list(SECTIONS):
+        SECTIONS[name][0](path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
