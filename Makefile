@@ -50,7 +50,7 @@ build: $(VENV)/.installed wheels/.fetched
 validate: $(VENV)/.installed
 	$(PYTHON) tools/build_extension.py --validate-only
 
-samples: $(VENV)/.installed
+samples: $(VENV)/.installed $(VENV42)/.installed
 	$(PYTHON) sample_blends/make_samples.py
 
 clean:

@@ -68,3 +68,16 @@ def clean_scene():
 def clip_name(request) -> str:
     """Each of the seven real clips in turn."""
     return request.param
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Work around Blender 4.2's bpy module crashing at interpreter exit once Rigify was imported.
+
+    The crash (a segfault during shutdown, after every test has run and been reported) would turn a
+    green run into exit code 139; leave with pytest's own exit status instead.
+    """
+    import atexit
+
+    if "rigify" in sys.modules:
+        code = int(exitstatus)
+        atexit.register(lambda: (sys.stdout.flush(), sys.stderr.flush(), os._exit(code)))

@@ -1,0 +1,286 @@
+"""Headless Workbench renders for the demo and the paper's figures (Figs. 2, 4 and 5).
+
+Works with the ``bpy`` module in background mode (no GPU: EGL warnings are printed and are harmless).
+Overlays (the support polygon, the ground-projected COM, a threat's path) are ordinary mesh objects in a
+collection of their own, "Anticipation Overlays", each with its own object colour, rendered with
+Workbench's object-colour shading; :func:`clear_overlays` removes them and their data again.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+OVERLAY_COLLECTION = "Anticipation Overlays"
+#: Custom property marking every datablock an overlay created, so clean-up never touches the user's data.
+_TAG = "anticipation_overlay"
+
+
+# --------------------------------------------------------------------------------------------------------
+# Overlay objects
+# --------------------------------------------------------------------------------------------------------
+
+def overlay_collection(scene: bpy.types.Scene | None = None) -> bpy.types.Collection:
+    """The "Anticipation Overlays" collection, created and linked to ``scene`` if needed."""
+    scene = scene or bpy.context.scene
+    coll = bpy.data.collections.get(OVERLAY_COLLECTION)
+    if coll is None:
+        coll = bpy.data.collections.new(OVERLAY_COLLECTION)
+        coll[_TAG] = True
+    if coll.name not in scene.collection.children:
+        scene.collection.children.link(coll)
+    return coll
+
+
+def _rgba(color: Sequence[float]) -> tuple[float, float, float, float]:
+    c = tuple(float(x) for x in color)
+    if len(c) == 3:
+        c += (1.0,)
+    if len(c) != 4:
+        raise ValueError(f"a colour needs 3 or 4 components, not {len(c)}")
+    return c  # type: ignore[return-value]
+
+
+def _overlay_object(name: str, mesh: bpy.types.Mesh, color: Sequence[float],
+                    scene: bpy.types.Scene | None) -> bpy.types.Object:
+    rgba = _rgba(color)
+    old = bpy.data.objects.get(name)
+    if old is not None and old.get(_TAG):  # re-making an overlay replaces it
+        _remove_object(old)
+    mat = bpy.data.materials.new(name)
+    mat.diffuse_color = rgba
+    mat[_TAG] = True
+    mesh.materials.append(mat)
+    mesh[_TAG] = True
+    obj = bpy.data.objects.new(name, mesh)
+    obj.color = rgba
+    obj[_TAG] = True
+    obj.show_in_front = True
+    overlay_collection(scene).objects.link(obj)
+    return obj
+
+
+def make_polygon_object(name: str, xy_points: np.ndarray | Sequence[Sequence[float]], z: float,
+                        color: Sequence[float], scene: bpy.types.Scene | None = None) -> bpy.types.Object:
+    """A flat filled polygon at height ``z`` (world units), e.g. the support polygon (Section IV, Fig. 5).
+
+    ``xy_points``: (N, 2) the polygon's corners in order (a convex hull's vertices; N >= 3).  Pass ``z`` a
+    little above the ground (a few mm) so the floor does not hide it.  The fill is a triangle fan, which is
+    exact for convex polygons.
+    """
+    pts = np.asarray(xy_points, dtype=float).reshape(-1, 2)
+    if len(pts) < 3 or not np.isfinite(pts).all():
+        raise ValueError(f"polygon {name!r} needs at least 3 finite points, got {len(pts)}")
+    # Counter-clockwise seen from above, so the face's normal points up.
+    area2 = np.sum(pts[:, 0] * np.roll(pts[:, 1], -1) - np.roll(pts[:, 0], -1) * pts[:, 1])
+    if area2 < 0:
+        pts = pts[::-1]
+    verts = [(float(x), float(y), float(z)) for x, y in pts]
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(verts, [], [tuple(range(len(verts)))])
+    mesh.update()
+    return _overlay_object(name, mesh, color, scene)
+
+
+def _uv_sphere(radius: float, seg: int = 16, rings: int = 8) -> tuple[list, list]:
+    verts = [(0.0, 0.0, -radius)]
+    for k in range(1, rings):
+        phi = -np.pi / 2 + np.pi * k / rings
+        for i in range(seg):
+            th = 2 * np.pi * i / seg
+            verts.append((radius * np.cos(phi) * np.cos(th), radius * np.cos(phi) * np.sin(th),
+                          radius * np.sin(phi)))
+    verts.append((0.0, 0.0, radius))
+    faces = [(0, 1 + (i + 1) % seg, 1 + i) for i in range(seg)]
+    for k in range(rings - 2):
+        a, b = 1 + k * seg, 1 + (k + 1) * seg
+        faces += [(a + i, a + (i + 1) % seg, b + (i + 1) % seg, b + i) for i in range(seg)]
+    top, last = len(verts) - 1, 1 + (rings - 2) * seg
+    faces += [(last + i, last + (i + 1) % seg, top) for i in range(seg)]
+    return verts, faces
+
+
+def _cross(radius: float, thickness: float) -> tuple[list, list]:
+    """Three orthogonal bars (a 3D cross) of half-length ``radius``."""
+    verts, faces = [], []
+    for axis in range(3):
+        half = np.full(3, thickness / 2)
+        half[axis] = radius
+        base = len(verts)
+        for c in np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T:
+            verts.append(tuple(c * half))
+        faces += [tuple(base + i for i in f) for f in
+                  ((0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3))]
+    return verts, faces
+
+
+def make_marker_object(name: str, location: Sequence[float], radius: float, color: Sequence[float],
+                       shape: str = "SPHERE", scene: bpy.types.Scene | None = None) -> bpy.types.Object:
+    """A small marker at ``location`` (world), e.g. the ground-projected COM (Section IV, Fig. 2).
+
+    ``shape``: "SPHERE" (a UV sphere of ``radius``) or "CROSS" (three bars of half-length ``radius``).
+    """
+    loc = np.asarray(location, dtype=float)
+    if loc.shape != (3,) or not np.isfinite(loc).all() or not radius > 0:
+        raise ValueError(f"marker {name!r} needs a finite 3D location and a positive radius")
+    if shape == "SPHERE":
+        verts, faces = _uv_sphere(radius)
+    elif shape == "CROSS":
+        verts, faces = _cross(radius, radius * 0.25)
+    else:
+        raise ValueError(f"unknown marker shape {shape!r} (SPHERE or CROSS)")
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(verts, [], faces)
+    if shape == "SPHERE":
+        if hasattr(mesh, "shade_smooth"):
+            mesh.shade_smooth()
+        else:
+            mesh.polygons.foreach_set("use_smooth", [True] * len(mesh.polygons))
+    mesh.update()
+    obj = _overlay_object(name, mesh, color, scene)
+    obj.location = tuple(loc)
+    return obj
+
+
+def _remove_object(obj: bpy.types.Object) -> None:
+    mesh = obj.data if obj.type == "MESH" else None
+    mats = [m for m in (mesh.materials if mesh else []) if m is not None and m.get(_TAG)]
+    bpy.data.objects.remove(obj, do_unlink=True)
+    if mesh is not None and mesh.users == 0:
+        bpy.data.meshes.remove(mesh)
+    for m in mats:
+        if m.users == 0:
+            bpy.data.materials.remove(m)
+
+
+def clear_overlays() -> int:
+    """Remove every overlay object (and its mesh and material) and the overlay collection; returns a count."""
+    coll = bpy.data.collections.get(OVERLAY_COLLECTION)
+    objs = [o for o in bpy.data.objects if o.get(_TAG)]
+    for obj in objs:
+        _remove_object(obj)
+    if coll is not None and coll.get(_TAG) and not coll.objects:
+        bpy.data.collections.remove(coll)
+    return len(objs)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Rendering
+# --------------------------------------------------------------------------------------------------------
+
+ENGINE = "BLENDER_WORKBENCH"
+
+
+def render_frames(scene: bpy.types.Scene, frames: Iterable[int], out_dir: str | Path, prefix: str,
+                  resolution: tuple[int, int] = (640, 480),
+                  before_frame: Callable[[int], None] | None = None) -> list[Path]:
+    """Render ``frames`` of ``scene`` with Workbench to ``out_dir/<prefix>_<frame:04d>.png``.
+
+    Object colours are used (each overlay keeps its own colour) with the "Standard" view transform so the
+    colours in the PNG are the objects' colours shaded by the studio light.  ``before_frame(f)`` runs after
+    the frame is set and before it renders (to rebuild per-frame overlays).  The scene's render settings
+    and current frame are restored afterwards.  Raises ValueError if the scene has no camera.
+    """
+    if scene.camera is None:
+        raise ValueError(f"scene {scene.name!r} has no camera to render from")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    r, shading = scene.render, scene.display.shading
+    saved = {
+        "engine": r.engine, "rx": r.resolution_x, "ry": r.resolution_y, "pct": r.resolution_percentage,
+        "path": r.filepath, "fmt": r.image_settings.file_format, "mode": r.image_settings.color_mode,
+        "color_type": shading.color_type, "light": shading.light,
+        "view": scene.view_settings.view_transform, "look": scene.view_settings.look,
+        "frame": scene.frame_current,
+    }
+    paths: list[Path] = []
+    try:
+        r.engine = ENGINE
+        r.resolution_x, r.resolution_y = int(resolution[0]), int(resolution[1])
+        r.resolution_percentage = 100
+        r.image_settings.file_format = "PNG"
+        r.image_settings.color_mode = "RGB"
+        shading.color_type = "OBJECT"
+        if shading.light not in ("STUDIO", "MATCAP"):
+            shading.light = "STUDIO"
+        scene.view_settings.view_transform = "Standard"
+        scene.view_settings.look = "None"
+        for f in frames:
+            scene.frame_set(int(f))
+            if before_frame is not None:
+                before_frame(int(f))
+            path = out / f"{prefix}_{int(f):04d}.png"
+            r.filepath = str(path)
+            bpy.ops.render.render(write_still=True, scene=scene.name)
+            if not path.exists():
+                raise RuntimeError(f"Workbench did not write {path}")
+            paths.append(path)
+    finally:
+        r.engine = saved["engine"]
+        r.resolution_x, r.resolution_y, r.resolution_percentage = saved["rx"], saved["ry"], saved["pct"]
+        r.filepath = saved["path"]
+        r.image_settings.file_format = saved["fmt"]
+        r.image_settings.color_mode = saved["mode"]
+        shading.color_type, shading.light = saved["color_type"], saved["light"]
+        scene.view_settings.view_transform, scene.view_settings.look = saved["view"], saved["look"]
+        scene.frame_set(saved["frame"])
+    return paths
+
+
+# --------------------------------------------------------------------------------------------------------
+# PNG read / write and strips
+# --------------------------------------------------------------------------------------------------------
+
+def read_png(path: str | Path) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA of a PNG, top row first, read with Blender's image API (no colour conversion)."""
+    img = bpy.data.images.load(str(path), check_existing=False)
+    try:
+        w, h = img.size
+        px = np.empty(w * h * 4, dtype=np.float32)
+        img.pixels.foreach_get(px)
+    finally:
+        bpy.data.images.remove(img)
+    rgba = np.round(px.reshape(h, w, 4) * 255.0).clip(0, 255).astype(np.uint8)
+    return rgba[::-1]  # Blender stores the bottom row first
+
+
+def write_png(path: str | Path, rgba: np.ndarray) -> Path:
+    """Write an (H, W, 3|4) uint8 array as a PNG (pure Python: zlib + struct), top row first."""
+    arr = np.ascontiguousarray(rgba, dtype=np.uint8)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4):
+        raise ValueError(f"expected an (H, W, 3|4) image, got shape {arr.shape}")
+    h, w, c = arr.shape
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), arr.reshape(h, w * c)], axis=1).tobytes()
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        crc = zlib.crc32(tag + data) & 0xFFFFFFFF
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", crc)
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 6 if c == 4 else 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(png)
+    return path
+
+
+def compose_strip(images: Sequence[str | Path], out_path: str | Path, gap: int = 4,
+                  background: Sequence[int] = (255, 255, 255)) -> Path:
+    """Paste PNGs side by side (top-aligned, ``gap`` pixels apart) into one PNG strip; returns its path."""
+    if not images:
+        raise ValueError("compose_strip needs at least one image")
+    tiles = [read_png(p)[..., :3] for p in images]
+    height = max(t.shape[0] for t in tiles)
+    width = sum(t.shape[1] for t in tiles) + gap * (len(tiles) - 1)
+    strip = np.empty((height, width, 3), dtype=np.uint8)
+    strip[...] = np.asarray(background, dtype=np.uint8)[:3]
+    x = 0
+    for t in tiles:
+        strip[: t.shape[0], x: x + t.shape[1]] = t
+        x += t.shape[1] + gap
+    return write_png(out_path, strip)

@@ -1,0 +1,269 @@
+"""Analytic two-bone inverse kinematics with a swivel angle (Section V-A, "arm IK chains"; Section IV).
+
+The paper treats each arm as an explicit IK chain whose hand position and elbow *swivel* angle drive the
+motion (Section V-A), the Block rule places the hands with a reach distance and a swivel from "in" to "out"
+(Section III-C), and the balance search treats the legs as two IK chains with the feet fixed (Section IV).
+With the root (shoulder, hip) and end (wrist, ankle) fixed, the mid joint (elbow, knee) is free to sweep a
+circle whose plane has the root->end vector as its normal; the swivel angle is the position on that circle.
+
+Conventions used throughout:
+
+* Positions are (F, 3) arrays (or (3,), broadcast over frames); lengths are scalars or (F,) arrays.
+* ``pole`` is a *direction* (not a point).  Swivel 0 puts the mid joint on the side of the root->end axis
+  that ``pole`` points to, in the plane containing the axis and ``pole``.  Positive swivel turns the mid joint
+  about the root->end axis by the right-hand rule.  Without a pole, -Z (elbow down) is used; whenever the pole
+  is (nearly) parallel to the axis a fixed fallback direction is used so the result is never NaN.
+* Quaternions are (w, x, y, z), as Blender and :class:`~.skeleton.PoseChannels` store them.
+
+Everything is vectorised over frames and never produces NaN, even for zero-length bones, a target on the
+root, or a pole along the axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+_EPS = 1e-12
+#: Pole used when none is given: the mid joint (elbow) hangs down.
+DEFAULT_POLE = np.array([0.0, 0.0, -1.0])
+#: Fallback directions, tried in order when the pole (or a normal) is degenerate.
+_FALLBACKS = (np.array([0.0, 0.0, -1.0]), np.array([0.0, -1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+
+
+def _as_frames(a: np.ndarray | float, n: int, width: int | None = 3) -> np.ndarray:
+    arr = np.asarray(a, dtype=float)
+    if width is None:
+        return np.broadcast_to(arr, (n,)).astype(float)
+    return np.broadcast_to(arr, (n, width)).astype(float)
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(v, axis=-1)
+
+
+def _unit(v: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
+    """Rows of ``v`` normalised; rows that are (nearly) zero become ``fallback`` rows (or +X)."""
+    n = _norm(v)[..., None]
+    ok = n > 1e-9
+    out = np.where(ok, v / np.where(ok, n, 1.0), 0.0)
+    if fallback is None:
+        fallback = np.array([1.0, 0.0, 0.0])
+    fb = np.broadcast_to(fallback, out.shape)
+    return np.where(ok, out, fb)
+
+
+def _perpendicular(axis: np.ndarray, pole: np.ndarray) -> np.ndarray:
+    """Unit component of ``pole`` perpendicular to the unit ``axis`` rows, with deterministic fallbacks."""
+    out = np.zeros_like(axis)
+    done = np.zeros(len(axis), dtype=bool)
+    for cand in (pole,) + tuple(np.broadcast_to(f, axis.shape) for f in _FALLBACKS):
+        perp = cand - np.sum(cand * axis, axis=1, keepdims=True) * axis
+        n = _norm(perp)
+        # A candidate is usable if it keeps a clear component off the axis.
+        ok = (~done) & (n > 1e-6 * np.maximum(_norm(cand), _EPS)) & (n > 1e-12)
+        out[ok] = perp[ok] / n[ok, None]
+        done |= ok
+        if done.all():
+            break
+    return out
+
+
+def two_bone_ik(
+    root: np.ndarray,
+    l1: float | np.ndarray,
+    l2: float | np.ndarray,
+    target: np.ndarray,
+    pole: np.ndarray | None = None,
+    swivel: float | np.ndarray = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solve a two-bone chain analytically (Section V-A arm chains; Section IV leg chains).
+
+    Args:
+        root: (F, 3) or (3,) position of the chain's root joint (shoulder, hip).
+        l1: length of the upper bone (root -> mid), scalar or (F,).
+        l2: length of the lower bone (mid -> end), scalar or (F,).
+        target: (F, 3) or (3,) desired position of the end joint (wrist, ankle).
+        pole: (F, 3) or (3,) direction the mid joint points to at swivel 0 (default -Z, elbow down).
+        swivel: radians, scalar or (F,): rotation of the mid joint about the root->target axis, away from
+            the plane containing the axis and ``pole`` (right-hand rule about root->target).
+
+    Returns:
+        ``(mid, end, reached)``: (F, 3) mid-joint positions, (F, 3) end-joint positions and (F,) bool.
+        The end joint equals the target when it is reachable (``|l1 - l2| <= distance <= l1 + l2``);
+        otherwise the target is clamped along the root->target direction to the nearest reachable distance
+        and ``reached`` is False.  Bone lengths are preserved exactly in every case.
+    """
+    root = np.asarray(root, dtype=float)
+    target = np.asarray(target, dtype=float)
+    n = max(root.reshape(-1, 3).shape[0], target.reshape(-1, 3).shape[0],
+            np.asarray(l1).size, np.asarray(l2).size, np.asarray(swivel).size,
+            1 if pole is None else np.asarray(pole).reshape(-1, 3).shape[0])
+    root = _as_frames(root, n)
+    target = _as_frames(target, n)
+    l1 = np.abs(_as_frames(l1, n, None))
+    l2 = np.abs(_as_frames(l2, n, None))
+    swivel = _as_frames(swivel, n, None)
+    pole = _as_frames(DEFAULT_POLE if pole is None else pole, n)
+
+    offset = target - root
+    dist = _norm(offset)
+    # Direction root -> target; a target on the root has no direction: point along the pole instead.
+    axis = _unit(offset, fallback=None)
+    on_root = dist <= 1e-12
+    if on_root.any():
+        axis[on_root] = _unit(pole[on_root], fallback=np.array([0.0, 0.0, -1.0]))
+
+    reach_max = l1 + l2
+    reach_min = np.abs(l1 - l2)
+    tol = 1e-12 * np.maximum(reach_max, 1e-12)  # round-off only: a met target is met to ~1e-12
+    reached = (dist <= reach_max + tol) & (dist >= reach_min - tol)
+    d = np.clip(dist, reach_min, reach_max)
+    safe_d = np.maximum(d, 1e-12)
+
+    # Distance along the axis from root to the circle's centre, and the circle's radius.  The radius is
+    # the triangle's height over the root-end side, from Heron's formula (no cancellation near a straight
+    # chain); a clamped chain is exactly straight: stretched (mid on the axis at l1) or folded back.
+    diff = l1 - l2  # grouped so that nothing cancels catastrophically (l1 close to l2, d tiny)
+    along = (diff * reach_max + d * d) / (2.0 * safe_d)
+    heron = (np.maximum(reach_max + d, 0.0) * np.maximum(reach_max - d, 0.0)
+             * np.maximum(d + diff, 0.0) * np.maximum(d - diff, 0.0))
+    radius = np.sqrt(heron) / (2.0 * safe_d)
+    on_axis = d <= 1e-12  # l1 == l2 folded onto the root: the mid joint is anywhere on a sphere
+    along = np.where(on_axis, 0.0, np.clip(along, -l1, l1))
+    radius = np.where(on_axis, l1, np.minimum(radius, l1))
+    straight = ~reached & ~on_axis
+    along = np.where(straight, np.where((dist > reach_max) | (l1 >= l2), l1, -l1), along)
+    radius = np.where(straight, 0.0, radius)
+
+    u = _perpendicular(axis, pole)
+    v = np.cross(axis, u)
+    c, s = np.cos(swivel)[:, None], np.sin(swivel)[:, None]
+    mid = root + along[:, None] * axis + radius[:, None] * (c * u + s * v)
+    # A reachable target is met exactly; an unreachable one is clamped along the root->target direction.
+    end = np.where(reached[:, None], target, root + d[:, None] * axis)
+    return mid, end, reached
+
+
+def swivel_angle(root: np.ndarray, mid: np.ndarray, end: np.ndarray,
+                 pole: np.ndarray | None = None) -> np.ndarray:
+    """The swivel angle of a given chain (the inverse of :func:`two_bone_ik`'s ``swivel``), Section V-A.
+
+    The paper interpolates the elbow swivel from the mocap value to the anticipation pose's value; this
+    measures it.  Returns (F,) radians in (-pi, pi]; 0 for a straight chain (the mid joint on the axis).
+    """
+    root, mid, end = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (root, mid, end))
+    n = max(len(root), len(mid), len(end))
+    root, mid, end = (_as_frames(a, n) for a in (root, mid, end))
+    pole = _as_frames(DEFAULT_POLE if pole is None else pole, n)
+    axis = _unit(end - root)
+    on_root = _norm(end - root) <= 1e-12
+    if on_root.any():
+        axis[on_root] = _unit(pole[on_root], fallback=np.array([0.0, 0.0, -1.0]))
+    u = _perpendicular(axis, pole)
+    v = np.cross(axis, u)
+    w = mid - root
+    w = w - np.sum(w * axis, axis=1, keepdims=True) * axis
+    return np.arctan2(np.sum(w * v, axis=1), np.sum(w * u, axis=1))
+
+
+def aim_rotation(from_dirs: np.ndarray, to_dirs: np.ndarray) -> np.ndarray:
+    """(F, 4) shortest-arc quaternions (w, x, y, z) turning each ``from_dirs`` row onto ``to_dirs``.
+
+    Opposite directions turn by pi about an axis perpendicular to ``from_dirs``; zero vectors give the
+    identity.  Built with :class:`scipy.spatial.transform.Rotation` (rotation vectors).
+    """
+    a = np.atleast_2d(np.asarray(from_dirs, dtype=float))
+    b = np.atleast_2d(np.asarray(to_dirs, dtype=float))
+    n = max(len(a), len(b))
+    a, b = _as_frames(a, n), _as_frames(b, n)
+    zero = (_norm(a) <= 1e-12) | (_norm(b) <= 1e-12)
+    a, b = _unit(a), _unit(b)
+    cross = np.cross(a, b)
+    sin = _norm(cross)
+    cos = np.clip(np.sum(a * b, axis=1), -1.0, 1.0)
+    angle = np.arctan2(sin, cos)
+    axis = np.where((sin > 1e-9)[:, None], cross / np.maximum(sin, 1e-300)[:, None], 0.0)
+    opposite = (sin <= 1e-9) & (cos < 0.0)
+    if opposite.any():
+        axis[opposite] = _perpendicular(a[opposite], np.broadcast_to([1.0, 0.0, 0.0], a[opposite].shape))
+    rotvec = axis * np.where(zero, 0.0, angle)[:, None]
+    return _xyzw_to_wxyz(Rotation.from_rotvec(rotvec).as_quat())
+
+
+def reaim_rotation(rotation: np.ndarray, axis: np.ndarray, new_dirs: np.ndarray) -> np.ndarray:
+    """A bone's new world rotation after turning its direction onto ``new_dirs`` with minimal twist.
+
+    Args:
+        rotation: (F, 4) or (4,) the bone's current world (armature-space) rotation, (w, x, y, z).
+        axis: (3,) the bone's direction in its own frame (Blender bones point along local +Y: ``(0, 1, 0)``).
+        new_dirs: (F, 3) the direction the bone must point to.
+
+    Returns (F, 4): ``aim(current_dir -> new_dir) * rotation``, the swing that leaves the twist untouched.
+    """
+    rot = Rotation.from_quat(_wxyz_to_xyzw(np.atleast_2d(np.asarray(rotation, dtype=float))))
+    new_dirs = np.atleast_2d(np.asarray(new_dirs, dtype=float))
+    n = max(len(rot), len(new_dirs))
+    if len(rot) == 1 and n > 1:
+        rot = Rotation.from_quat(np.repeat(rot.as_quat(), n, axis=0))
+    cur = rot.apply(np.broadcast_to(np.asarray(axis, dtype=float), (n, 3)))
+    swing = Rotation.from_quat(_wxyz_to_xyzw(aim_rotation(cur, _as_frames(new_dirs, n))))
+    return _xyzw_to_wxyz((swing * rot).as_quat())
+
+
+def chain_rotations(
+    rest_root: np.ndarray, rest_mid: np.ndarray, rest_end: np.ndarray,
+    root: np.ndarray, mid: np.ndarray, end: np.ndarray,
+    pole: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """World-space rotations taking a two-bone chain from one configuration to another (Section IV).
+
+    For a hinge chain (knee, elbow) the shortest arc alone would twist the lower bone off its hinge axis.
+    Here the upper bone's rotation takes the frame (upper direction, chain-plane normal) of the reference
+    chain onto that of the new chain, and the lower bone's rotation does the same with the lower direction,
+    so a chain that was planar stays a pure hinge and the bones keep their twist about the plane.  Where a
+    chain is straight (no plane) the normal comes from ``pole`` (default -Z), so nothing is NaN.
+
+    Args:
+        rest_root, rest_mid, rest_end: (F, 3) or (3,) the reference joint positions (e.g. the rest pose).
+        root, mid, end: (F, 3) the new joint positions (e.g. from :func:`two_bone_ik`).
+        pole: direction used to build the plane of a straight chain.
+
+    Returns:
+        ``(q_upper, q_lower)``: (F, 4) quaternions (w, x, y, z) in the same (armature) space; a bone's new
+        world rotation is ``q * reference_world_rotation``.
+    """
+    joints = (rest_root, rest_mid, rest_end, root, mid, end)
+    arrays = [np.atleast_2d(np.asarray(a, dtype=float)) for a in joints]
+    n = max(len(a) for a in arrays)
+    rr, rm, re, r, m, e = (_as_frames(a, n) for a in arrays)
+    pole = _as_frames(DEFAULT_POLE if pole is None else pole, n)
+
+    def frame(a: np.ndarray, b: np.ndarray, c: np.ndarray, first: np.ndarray) -> np.ndarray:
+        # y: the bone's direction (the chain's axis for a zero-length bone); z: the chain plane's normal
+        # made perpendicular to y (from the pole when the chain is straight); x completes the frame.
+        axis = _unit(c - a, fallback=_unit(pole[:1], fallback=DEFAULT_POLE)[0])
+        y = np.where((_norm(first) > 1e-12)[:, None], _unit(first), axis)
+        normal = np.cross(b - a, c - b)
+        z = normal - np.sum(normal * y, axis=1, keepdims=True) * y
+        zn = _norm(z)
+        ok = zn > np.maximum(1e-9 * _norm(b - a) * _norm(c - b), 1e-300)
+        z = np.where(ok[:, None], z / np.where(ok, zn, 1.0)[:, None], _perpendicular(y, np.cross(y, pole)))
+        x = np.cross(y, z)
+        return np.stack([x, y, z], axis=2)  # columns are the frame's axes
+
+    def between(f_ref: np.ndarray, f_new: np.ndarray) -> np.ndarray:
+        mat = f_new @ np.transpose(f_ref, (0, 2, 1))
+        return _xyzw_to_wxyz(Rotation.from_matrix(mat).as_quat())
+
+    ref_up, new_up = frame(rr, rm, re, rm - rr), frame(r, m, e, m - r)
+    ref_lo, new_lo = frame(rr, rm, re, re - rm), frame(r, m, e, e - m)
+    return between(ref_up, new_up), between(ref_lo, new_lo)
+
+
+def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    return np.asarray(q)[..., [1, 2, 3, 0]]
+
+
+def _xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    return np.asarray(q)[..., [3, 0, 1, 2]]
