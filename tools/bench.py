@@ -157,6 +157,50 @@ def bench_write(path: Path) -> None:
     print(ratio_line("write including reading the action", "bake_action", theirs_t, both_t, what))
 
 
+@section("pose", "sustained pose: rules + BFGS balance per threat (median ms, iterations), Section IV")
+def bench_pose(path: Path) -> None:
+    """Median time of the rules + balance for threats from many directions on a standing frame.
+
+    The issue's aim for live preview is a median <= 5 ms.  Measured on the standing stretch of
+    cmu_131_01 (3dsMax CMU), for 5 azimuths x 3 elevations x 2 sizes at the head.
+    """
+    import bpy
+    import numpy as np
+
+    from anticipation_addon.adapters.analysis import analyse
+    from anticipation_addon.core import anticipation as A
+    from anticipation_addon.core.threat import Threat, aim_direction, mass_from_size, radius_from_size
+
+    clip = MOCAP_DIR / "cmu_131_01_start_walk_stop_3dsmax.bvh"
+    obj = load_clip(clip if clip.exists() else path)
+    a = analyse(obj, bpy.context.scene)
+    both = a.support.planted["l"] & a.support.planted["r"]
+    fi = int(np.flatnonzero(both)[len(np.flatnonzero(both)) // 2])
+    world, model = a.world, a.model
+    la = min(fi + A.lookahead_frames(a.fps), len(world) - 1)
+    ch = A.frame_channels(a.data.pose, fi)
+    com_la = model.com(world[la][None])[0]
+    facing, left = model.frame(world[fi:fi + 1])
+    head = model.points(world[fi:fi + 1])["head"][0]
+    times, iters = [], []
+    for az in (-60, -30, 0, 30, 60):
+        for el in (-10, 5, 20):
+            for size in (0.2, 0.8):
+                frm = aim_direction(az, el, facing[0], left[0])
+                thr = Threat(collision_point=head, direction=-frm, speed=26.0, radius=radius_from_size(size),
+                             mass=mass_from_size(size), size=size, metres_per_unit=model.metres_per_unit)
+                t0 = time.perf_counter()
+                res = A.sustained_pose(model, world[fi], ch, thr, com_la, a.support.ground)
+                times.append(time.perf_counter() - t0)
+                iters.append(res.balance.iterations)
+    med = float(np.median(times)) * 1e3
+    lo, hi = min(times) * 1e3, max(times) * 1e3
+    print(f"pose: rules + balance median {med:.1f} ms (min {lo:.1f}, max {hi:.1f}) over {len(times)} threats "
+          f"on frame {a.data.frames[fi]:g} of {obj.name}; aim 5 ms / median = {5.0 / med:.2f}; "
+          f"BFGS iterations median {np.median(iters):g} "
+          f"(min {min(iters)}, max {max(iters)})")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", action="append", choices=sorted(SECTIONS), metavar="NAME",

@@ -24,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .vec import cross3
+
 _EPS = 1e-12
 #: Pole used when none is given: the mid joint (elbow) hangs down.
 DEFAULT_POLE = np.array([0.0, 0.0, -1.0])
@@ -33,9 +35,10 @@ _FALLBACKS = (np.array([0.0, 0.0, -1.0]), np.array([0.0, -1.0, 0.0]), np.array([
 
 def _as_frames(a: np.ndarray | float, n: int, width: int | None = 3) -> np.ndarray:
     arr = np.asarray(a, dtype=float)
-    if width is None:
-        return np.broadcast_to(arr, (n,)).astype(float)
-    return np.broadcast_to(arr, (n, width)).astype(float)
+    shape = (n,) if width is None else (n, width)
+    if arr.shape == shape:
+        return arr.copy()
+    return np.broadcast_to(arr, shape).astype(float)
 
 
 def _norm(v: np.ndarray) -> np.ndarray:
@@ -137,7 +140,7 @@ def two_bone_ik(
     radius = np.where(straight, 0.0, radius)
 
     u = _perpendicular(axis, pole)
-    v = np.cross(axis, u)
+    v = cross3(axis, u)
     c, s = np.cos(swivel)[:, None], np.sin(swivel)[:, None]
     mid = root + along[:, None] * axis + radius[:, None] * (c * u + s * v)
     # A reachable target is met exactly; an unreachable one is clamped along the root->target direction.
@@ -161,7 +164,7 @@ def swivel_angle(root: np.ndarray, mid: np.ndarray, end: np.ndarray,
     if on_root.any():
         axis[on_root] = _unit(pole[on_root], fallback=np.array([0.0, 0.0, -1.0]))
     u = _perpendicular(axis, pole)
-    v = np.cross(axis, u)
+    v = cross3(axis, u)
     w = mid - root
     w = w - np.sum(w * axis, axis=1, keepdims=True) * axis
     return np.arctan2(np.sum(w * v, axis=1), np.sum(w * u, axis=1))
@@ -179,7 +182,7 @@ def aim_rotation(from_dirs: np.ndarray, to_dirs: np.ndarray) -> np.ndarray:
     a, b = _as_frames(a, n), _as_frames(b, n)
     zero = (_norm(a) <= 1e-12) | (_norm(b) <= 1e-12)
     a, b = _unit(a), _unit(b)
-    cross = np.cross(a, b)
+    cross = cross3(a, b)
     sin = _norm(cross)
     cos = np.clip(np.sum(a * b, axis=1), -1.0, 1.0)
     angle = np.arctan2(sin, cos)
@@ -244,12 +247,12 @@ def chain_rotations(
         # made perpendicular to y (from the pole when the chain is straight); x completes the frame.
         axis = _unit(c - a, fallback=_unit(pole[:1], fallback=DEFAULT_POLE)[0])
         y = np.where((_norm(first) > 1e-12)[:, None], _unit(first), axis)
-        normal = np.cross(b - a, c - b)
+        normal = cross3(b - a, c - b)
         z = normal - np.sum(normal * y, axis=1, keepdims=True) * y
         zn = _norm(z)
         ok = zn > np.maximum(1e-9 * _norm(b - a) * _norm(c - b), 1e-300)
-        z = np.where(ok[:, None], z / np.where(ok, zn, 1.0)[:, None], _perpendicular(y, np.cross(y, pole)))
-        x = np.cross(y, z)
+        z = np.where(ok[:, None], z / np.where(ok, zn, 1.0)[:, None], _perpendicular(y, cross3(y, pole)))
+        x = cross3(y, z)
         return np.stack([x, y, z], axis=2)  # columns are the frame's axes
 
     def between(f_ref: np.ndarray, f_new: np.ndarray) -> np.ndarray:

@@ -205,7 +205,13 @@ class PointRig:
 
     def head_point(self, bone: int) -> int:
         """Index of the point at bone ``bone``'s head."""
-        return self.index[f"head:{self.skel.names[bone]}"]
+        try:
+            return self._head_index[bone]
+        except (AttributeError, KeyError):
+            if not hasattr(self, "_head_index"):
+                self._head_index = {}
+            i = self._head_index[bone] = self.index[f"head:{self.skel.names[bone]}"]
+            return i
 
     def role_point(self, role: str) -> int:
         """Index of the point at the head of the bone playing ``role``."""
