@@ -71,13 +71,16 @@ def clip_name(request) -> str:
 
 
 def pytest_sessionfinish(session, exitstatus):
-    """Work around Blender 4.2's bpy module crashing at interpreter exit once Rigify was imported.
+    """Work around Blender 4.2's bpy module crashing at interpreter exit.
 
-    The crash (a segfault during shutdown, after every test has run and been reported) would turn a
-    green run into exit code 139; leave with pytest's own exit status instead.
+    The bpy 4.2 module segfaults in its own teardown once Rigify was imported, or once any property
+    with a Python callback (an update or poll function, as the add-on's threat properties have) was
+    registered, even after unregistering it; 5.0 does not.  The crash comes after every test has run
+    and been reported, but would turn a green run into exit code 139: leave with pytest's own status.
     """
     import atexit
 
-    if "rigify" in sys.modules:
+    bpy = sys.modules.get("bpy")
+    if "rigify" in sys.modules or (bpy is not None and bpy.app.version < (4, 3, 0)):
         code = int(exitstatus)
         atexit.register(lambda: (sys.stdout.flush(), sys.stderr.flush(), os._exit(code)))

@@ -5,8 +5,6 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, CollectionProperty, FloatProperty, IntProperty, StringProperty
 
-from ..core.roles import LABELS, REQUIRED
-
 
 class ANTICIPATION_PG_role(bpy.types.PropertyGroup):
     """One role of the paper's skeleton and the bone that plays it."""
@@ -18,14 +16,6 @@ class ANTICIPATION_PG_role(bpy.types.PropertyGroup):
         description="Bones between this role and the next one up the chain; they share this role's "
         "rotation in proportion to their length (comma separated)",
     )
-
-    @property
-    def label(self) -> str:
-        return LABELS.get(self.role, self.role)
-
-    @property
-    def required(self) -> bool:
-        return self.role in REQUIRED
 
 
 class ANTICIPATION_PG_rig(bpy.types.PropertyGroup):
