@@ -253,3 +253,20 @@ def test_margins_are_in_metres(name):
     both = sup.planted["l"] & sup.planted["r"]
     if both.any():
         assert np.nanmax(np.abs(sup.margin_m[both])) < 0.6
+
+
+def test_small_hull_matches_scipy_convex_hull():
+    """The per-frame hull of a few contact points (monotone chain) is scipy's ConvexHull, CCW."""
+    from scipy.spatial import ConvexHull
+
+    from anticipation_addon.core.contact import _hull_ccw
+
+    rng = np.random.default_rng(0)
+    for n in (3, 4, 5, 8, 10, 20):
+        for _ in range(50):
+            p = rng.normal(size=(n, 2))
+            ref = p[ConvexHull(p).vertices]
+            got = _hull_ccw(p)
+            assert len(got) == len(ref)
+            k = int(np.argmin(np.linalg.norm(ref - got[0], axis=1)))
+            assert np.allclose(np.roll(ref, -k, axis=0), got)

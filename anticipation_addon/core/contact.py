@@ -169,18 +169,54 @@ def planted_feet(foot_pts: dict[str, np.ndarray], fps: float, metres_per_unit: f
     return out
 
 
+def _monotone_chain(pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Andrew's monotone chain: the CCW hull of a few sorted, distinct 2-D points (collinear ones dropped)."""
+
+    def cross(o, a, b) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[tuple[float, float]] = []
+    for q in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], q) <= 0:
+            lower.pop()
+        lower.append(q)
+    upper: list[tuple[float, float]] = []
+    for q in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], q) <= 0:
+            upper.pop()
+        upper.append(q)
+    return lower[:-1] + upper[:-1]
+
+
+#: Up to this many points the hull is built by :func:`_monotone_chain` (Qhull's set-up cost dominates
+#: for the 5-10 contact points of a frame, and the polygon is built on every frame of a clip); above it,
+#: by scipy's ``ConvexHull``.  The tests check both give the same polygon.
+SMALL_HULL: int = 64
+
+
 def _hull_ccw(xy: np.ndarray) -> np.ndarray:
     """Convex hull (N, 2) of points, counter-clockwise; a segment or a point when they are degenerate."""
-    xy = np.unique(np.asarray(xy, float).round(12), axis=0)
-    if len(xy) <= 2:
-        return xy
-    try:
-        hull = ConvexHull(xy)
-        return xy[hull.vertices]  # scipy orders 2-D hull vertices counter-clockwise
-    except QhullError:
-        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-        i, j = np.unravel_index(d.argmax(), d.shape)
-        return xy[[i, j]]
+    xy = np.asarray(xy, float)
+    if len(xy) <= SMALL_HULL:
+        pts = sorted(set(map(tuple, xy.round(12).tolist())))
+        if len(pts) <= 2:
+            return np.array(pts, float).reshape(-1, 2)
+        hull = _monotone_chain(pts)
+        if len(hull) >= 3:
+            return np.array(hull, float)
+        xy = np.array(pts, float)
+    else:
+        xy = np.unique(xy.round(12), axis=0)
+        if len(xy) <= 2:
+            return xy
+        try:
+            hull = ConvexHull(xy)
+            return xy[hull.vertices]  # scipy orders 2-D hull vertices counter-clockwise
+        except QhullError:
+            pass
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)  # collinear points: the longest segment
+    i, j = np.unravel_index(d.argmax(), d.shape)
+    return xy[[i, j]]
 
 
 def support_points(foot_pts: dict[str, np.ndarray], planted: dict[str, np.ndarray], frame: int,

@@ -124,12 +124,16 @@ def offset_matrices(skel: Skeleton) -> np.ndarray:
     Blender's ``BKE_bone_offset_matrix_get``: ``bone_mat`` with the head offset by the parent's length
     along its Y axis, which equals ``inverse(parent.matrix_local) @ bone.matrix_local``.
     """
+    cached = getattr(skel, "_offset_matrices", None)
+    if cached is not None:
+        return cached
     rest = np.asarray(skel.rest, float)
     parents = np.asarray(skel.parents)
     offs = rest.copy()
     has = parents >= 0
     if np.any(has):
         offs[has] = np.linalg.inv(rest[parents[has]]) @ rest[has]
+    skel._offset_matrices = offs  # rest data: never edited in place
     return offs
 
 
@@ -455,8 +459,8 @@ def _decompose(basis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return basis[..., :3, 3].copy(), matrices_to_quaternions(rot), scale
 
 
-def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequence[float] | np.ndarray
-                                ) -> PoseChannels:
+def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequence[float] | np.ndarray,
+                                bones: np.ndarray | None = None) -> PoseChannels:
     """Local channels that reproduce armature-space matrices ``mats`` (F, B, 4, 4) (inverse FK).
 
     Each bone's basis is its parent transform (computed from the parent's given matrix) inverted and
@@ -464,6 +468,9 @@ def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequen
     location, rotation (unit quaternion) and scale.  Connected bones get a zero location (Blender
     ignores it).  This is how an edited pose (Section III-B skeleton, later the synthesised
     anticipation pose) is turned back into keyable channels.
+
+    ``bones``: only these bone indices are converted (their parents' matrices must be given); the
+    others get identity channels.  The pose editing converts only the bones it moved.
     """
     mats = np.asarray(mats, dtype=float)
     n_bones = len(skel)
@@ -476,8 +483,12 @@ def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequen
     parents = np.asarray(skel.parents)
     offs = offset_matrices(skel)
     simple = _is_simple(skel)
-    basis = np.empty_like(mats)
-    idx = np.flatnonzero(simple)
+    wanted = np.ones(n_bones, bool)
+    if bones is not None:
+        wanted[:] = False
+        wanted[np.asarray(bones, int)] = True
+    basis = np.broadcast_to(np.eye(4), mats.shape).copy()
+    idx = np.flatnonzero(simple & wanted)
     if len(idx):
         rel = offs[idx][None]
         child = idx[parents[idx] >= 0]
@@ -485,7 +496,7 @@ def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequen
         has_parent = parents[idx] >= 0
         par_mats[:, has_parent] = mats[:, parents[child]]
         basis[:, idx] = np.linalg.solve(par_mats @ rel, mats[:, idx])
-    for i in np.flatnonzero(~simple):
+    for i in np.flatnonzero(~simple & wanted):
         p = int(parents[i])
         rotscale, loc_mat, post_scale = _parent_transform(skel, i, None if p < 0 else mats[:, p], offs[i])
         m = mats[:, i].copy()

@@ -395,7 +395,7 @@ class PointRig:
         moved[..., :3, 3] = heads @ obj_inv[:3, :3].T + obj_inv[:3, 3]
         mats[:, bones] = moved
         src = np.arange(f) if len(channels) == f else np.zeros(f, int)
-        new = channels_from_pose_matrices(skel, mats, channels.frames[src])
+        new = channels_from_pose_matrices(skel, mats, channels.frames[src], bones=bones)
         out = PoseChannels(channels.frames[src].copy(), channels.location[src].copy(),
                            channels.rotation[src].copy(), channels.scale[src].copy())
         out.location[:, bones] = new.location[:, bones]
