@@ -14,6 +14,7 @@ import bpy
 
 from . import operators, overlay, panels, properties
 from .adapters import hooks
+from .adapters import preview as _preview
 
 #: Every class the add-on registers, in registration order (property groups first).
 CLASSES: tuple[type, ...] = properties.CLASSES + operators.CLASSES + panels.CLASSES
@@ -34,6 +35,7 @@ def register() -> None:
         bpy.utils.register_class(cls)
     properties.register_properties()
     overlay.register()  # the threat path draw handler; a no-op in background mode
+    _preview.register_handler()  # live preview (depsgraph_update_post); idle in background mode
     hooks.install()  # the threat layer reads facing, floor and scale from the mapped rig
     if hasattr(bpy.utils, "register_cli_command"):
         _CLI_HANDLE = bpy.utils.register_cli_command("anticipation", _cli_execute)
@@ -45,6 +47,7 @@ def unregister() -> None:
         bpy.utils.unregister_cli_command(_CLI_HANDLE)
         _CLI_HANDLE = None
     hooks.uninstall()
+    _preview.unregister_handler()
     overlay.unregister()
     properties.unregister_properties()
     for cls in reversed(CLASSES):

@@ -168,6 +168,10 @@ def _signature(obj: bpy.types.Object, scene: bpy.types.Scene) -> tuple:
 
 def cached_analysis(obj: bpy.types.Object, scene: bpy.types.Scene) -> Analysis:
     """:func:`analyse` of ``obj``, reused while its action, rig settings and transform are unchanged."""
+    from .preview import analysis_for, is_previewing  # here: the preview module imports this one
+
+    if is_previewing(obj):  # the active action is a pose preview: read the user's own action
+        return analysis_for(obj, scene)
     key = _signature(obj, scene)
     hit = _CACHE.get(key)
     if hit is None:

@@ -18,9 +18,13 @@ def register_properties() -> None:
     """Attach the add-on's pointer properties to Blender types (after CLASSES are registered)."""
     bpy.types.Object.anticipation_rig = bpy.props.PointerProperty(type=ANTICIPATION_PG_rig)
     bpy.types.Object.anticipation_threat = bpy.props.PointerProperty(type=ANTICIPATION_PG_threat)
+    from ..adapters.preview import live_property
+
+    bpy.types.Scene.anticipation_live = live_property()
 
 
 def unregister_properties() -> None:
     """Remove what :func:`register_properties` attached."""
+    del bpy.types.Scene.anticipation_live
     del bpy.types.Object.anticipation_threat
     del bpy.types.Object.anticipation_rig

@@ -1,0 +1,632 @@
+"""Preview of a threat's sustained pose on its target armature, and live mode (Sections III-C and IV).
+
+The sustained pose (the rules of Section III-C balanced by Section IV's search) is shown on the armature
+at the impact frame **without touching the user's action**:
+
+* :func:`preview_pose` writes the pose into a NEW action ``<original>.preview`` (one key per channel at
+  the impact frame, so the pose holds on every frame) and assigns it; the original action is kept with
+  a fake user and remembered on the armature (custom properties ``anticipation_preview_of``, ``..._slot``,
+  ``..._fake_user``, ``..._action``, ``..._threat``).  The preview action's manual frame range is the
+  original's, so range checks made while previewing still see the user's motion.  Previewing again
+  replaces the previous preview (one preview action per armature, never stacked).
+* :func:`end_preview` assigns the original action (and its slot on 4.4+/5.0) back exactly, restores its
+  fake-user flag and the pose bones' channels, and deletes the preview action and the custom properties.
+* :func:`update_preview` rewrites the preview's key values in place (no new action): what live mode does.
+* Live mode: :func:`on_depsgraph_update` (a persistent ``depsgraph_update_post`` handler) calls
+  :func:`live_update` when ``Scene.anticipation_live`` is on and a previewed threat Empty was updated.
+  Only updates of threat Empties count, and only when the threat's inputs (world matrix and
+  parameters) really changed, so the preview's own writes (the preview action and the armature) never
+  retrigger it; Blender evaluates tags made inside the handler in a second pass without calling
+  handlers again.  The armature's :class:`~.analysis.Analysis` (its whole motion read and measured) is
+  cached between updates and re-read only when the armature, its original action or its rig settings
+  change.  The handler never raises; in background mode it does nothing unless
+  :data:`LIVE_IN_BACKGROUND` is set (tests).
+
+The last solve's read-out (iterations, support margins, control terms, time) is stored on the preview
+action (``anticipation_solve``) for the Pose panel.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+from bpy.app.handlers import persistent
+
+from .. import compat
+from ..core.rotations import from_quaternions
+from ..core.skeleton import EULER_MODES, PoseChannels
+from ..properties.threat import ThreatError, is_threat, target_armature
+from .analysis import Analysis, analyse, cached_analysis
+from .armature import skeleton_from_armature
+from .pose import PoseError, ThreatPoses, threat_poses
+from .rig import RigError
+
+#: Custom properties on a previewing armature.
+PREVIEW_OF = "anticipation_preview_of"            # the original action's name
+PREVIEW_SLOT = "anticipation_preview_slot"        # the original slot's identifier ('' without slots)
+PREVIEW_FAKE_USER = "anticipation_preview_fake_user"  # the original's use_fake_user before the preview
+PREVIEW_ACTION = "anticipation_preview_action"    # the preview action's name
+PREVIEW_THREAT = "anticipation_preview_threat"    # the previewed threat's name
+PREVIEW_BASIS = "anticipation_preview_basis"      # the pose bones' channels before the preview
+_OBJ_KEYS = (PREVIEW_OF, PREVIEW_SLOT, PREVIEW_FAKE_USER, PREVIEW_ACTION, PREVIEW_THREAT, PREVIEW_BASIS)
+#: Custom properties on a preview action.
+ACTION_TAG = "anticipation_preview"               # marks a preview action; value: the armature's name
+SOLVE = "anticipation_solve"                      # the last solve's read-out (see solve_info)
+PREVIEW_SUFFIX = ".preview"
+
+#: Let the depsgraph handler run in background mode (bpy as a module); tests set it.
+LIVE_IN_BACKGROUND = False
+
+_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(location|rotation_quaternion|rotation_euler|'
+                   r'rotation_axis_angle|scale)$')
+
+
+class PreviewError(PoseError):
+    """A preview that cannot be made, updated or ended; the message says why (nothing was changed)."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# State of an armature
+# ---------------------------------------------------------------------------------------------------
+
+def is_previewing(obj: bpy.types.Object | None) -> bool:
+    """Whether ``obj`` shows a preview (it carries the preview's custom properties)."""
+    return obj is not None and getattr(obj, "type", None) == "ARMATURE" and obj.get(PREVIEW_OF) is not None
+
+
+def preview_action(obj: bpy.types.Object) -> bpy.types.Action | None:
+    """The preview action of a previewing armature (None if it was removed or is not ours)."""
+    if not is_previewing(obj):
+        return None
+    action = bpy.data.actions.get(str(obj.get(PREVIEW_ACTION, "")))
+    return action if action is not None and action.get(ACTION_TAG) is not None else None
+
+
+def original_action(obj: bpy.types.Object) -> bpy.types.Action | None:
+    """The user's action a previewing armature will get back (None if not previewing or deleted)."""
+    if not is_previewing(obj):
+        return None
+    return bpy.data.actions.get(str(obj[PREVIEW_OF]))
+
+
+def previewed_threat(obj: bpy.types.Object) -> bpy.types.Object | None:
+    """The threat Empty whose pose a previewing armature shows (None if gone)."""
+    if not is_previewing(obj):
+        return None
+    t = bpy.data.objects.get(str(obj.get(PREVIEW_THREAT, "")))
+    return t if is_threat(t) else None
+
+
+def last_solve(obj: bpy.types.Object) -> dict | None:
+    """The read-out of the last solve shown by ``obj``'s preview (see :func:`solve_info`), or None."""
+    action = preview_action(obj)
+    if action is None or action.get(SOLVE) is None:
+        return None
+    return action[SOLVE].to_dict()
+
+
+_BASIS_PROPS = (("location", 3), ("rotation_quaternion", 4), ("rotation_euler", 3),
+                ("rotation_axis_angle", 4), ("scale", 3))
+
+
+def _basis_snapshot(obj: bpy.types.Object) -> np.ndarray:
+    """Every pose bone's own channels (location, the three rotation kinds, scale), flat.
+
+    Blender writes an assigned action's values into the pose bones; the preview keys every channel, so
+    channels the user's action does not key would keep the preview's values after it ends.  They are
+    put back from this snapshot.
+    """
+    bones = obj.pose.bones
+    parts = []
+    for prop, width in _BASIS_PROPS:
+        buf = np.empty(len(bones) * width, dtype=np.float32)
+        bones.foreach_get(prop, buf)
+        parts.append(buf)
+    return np.concatenate(parts)
+
+
+def _basis_restore(obj: bpy.types.Object, flat) -> None:
+    bones = obj.pose.bones
+    flat = np.asarray(flat, dtype=np.float32)
+    if len(flat) != len(bones) * sum(w for _, w in _BASIS_PROPS):
+        return  # bones were added or removed while previewing: leave the pose as it is
+    start = 0
+    for prop, width in _BASIS_PROPS:
+        n = len(bones) * width
+        bones.foreach_set(prop, flat[start:start + n])
+        start += n
+
+
+def _slot_identifier(obj: bpy.types.Object) -> str:
+    ad = obj.animation_data
+    if not compat.HAS_SLOTTED_ACTIONS or ad is None or ad.action_slot is None:
+        return ""
+    return ad.action_slot.identifier
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reading the user's motion (cached)
+# ---------------------------------------------------------------------------------------------------
+
+_ANALYSES: dict[int, tuple[tuple, Analysis]] = {}
+
+
+def _action_key(action: bpy.types.Action, obj: bpy.types.Object) -> tuple:
+    curves = compat.fcurves_of(action, obj)
+    return (action.as_pointer(), action.name, tuple(action.frame_range), len(curves),
+            sum(len(fc.keyframe_points) for fc in curves))
+
+
+def _analysis_key(arm: bpy.types.Object, action: bpy.types.Action, scene: bpy.types.Scene) -> tuple:
+    rig = getattr(arm, "anticipation_rig", None)
+    rig_key = () if rig is None else (rig.mapped, rig.character_height, rig.total_mass,
+                                      tuple((r.role, r.bone, r.extra) for r in rig.roles))
+    return (arm.as_pointer(), arm.name, tuple(np.array(arm.matrix_world, float).ravel()),
+            len(arm.data.bones), tuple(pb.rotation_mode for pb in arm.pose.bones),
+            _action_key(action, arm), scene.render.fps, scene.render.fps_base, rig_key)
+
+
+def _assign(obj: bpy.types.Object, action: bpy.types.Action, slot_identifier: str) -> None:
+    slot = None
+    if compat.HAS_SLOTTED_ACTIONS and slot_identifier:
+        slot = action.slots.get(slot_identifier)
+    compat.assign_action(obj, action, slot)
+
+
+def analysis_for(arm: bpy.types.Object, scene: bpy.types.Scene) -> Analysis:
+    """The :class:`~.analysis.Analysis` of ``arm``'s motion: its original action while it previews.
+
+    Not previewing: :func:`~.analysis.cached_analysis`.  Previewing: the original action's analysis,
+    cached per armature and re-read only when the armature (transform, bones, rotation modes, rig
+    settings), the original action (keys) or the scene's frame rate change.  PoseError on bad input.
+    """
+    if not is_previewing(arm):
+        try:
+            return cached_analysis(arm, scene)
+        except RigError as exc:
+            raise PoseError(str(exc)) from None
+    action = original_action(arm)
+    if action is None:
+        raise PreviewError(f"armature {arm.name!r} previews a pose but its action "
+                           f"{arm[PREVIEW_OF]!r} is gone: End Preview, then assign the motion again")
+    key = _analysis_key(arm, action, scene)
+    hit = _ANALYSES.get(arm.as_pointer())
+    if hit is not None and hit[0] == key:
+        try:
+            if hit[1].obj == arm:  # not a reused pointer from a file loaded since
+                return hit[1]
+        except ReferenceError:
+            pass
+    # Read the user's action: make it active for the read, then put the preview back.
+    ad = arm.animation_data
+    preview, slot = ad.action, _slot_identifier(arm)
+    try:
+        _assign(arm, action, str(arm.get(PREVIEW_SLOT, "")))
+        if arm.get(PREVIEW_BASIS) is not None:  # unkeyed channels read as they were before the preview
+            _basis_restore(arm, arm[PREVIEW_BASIS])
+        try:
+            result = analyse(arm, scene)
+        finally:
+            _assign(arm, preview, slot)
+    except RigError as exc:
+        raise PoseError(str(exc)) from None
+    if len(_ANALYSES) > 16:
+        _ANALYSES.clear()
+    _ANALYSES[arm.as_pointer()] = (key, result)
+    return result
+
+
+def clear_cache() -> None:
+    """Forget every cached analysis and live signature."""
+    _ANALYSES.clear()
+    _SIGNATURES.clear()
+
+
+def compute(threat_obj: bpy.types.Object, scene: bpy.types.Scene) -> ThreatPoses:
+    """The threat's poses on its target, from the target's own motion even while it previews.
+
+    PoseError (with the reason) on a bad threat, a missing or deleted target, an impact frame outside
+    the action, or a rig that cannot be mapped; nothing is changed.
+    """
+    if not is_threat(threat_obj):
+        name = getattr(threat_obj, "name", None)
+        raise PoseError(f"{name!r} is not a threat: select a threat Empty (Add Threat makes one)"
+                        if name else "no threat: select a threat Empty (Add Threat makes one)")
+    try:
+        arm = target_armature(threat_obj, scene)
+    except ThreatError as exc:
+        raise PoseError(str(exc)) from None
+    tp = threat_poses(threat_obj, scene, analysis=analysis_for(arm, scene))
+    pose = tp.poses.sustained.pose
+    if not (np.all(np.isfinite(pose.rotation)) and np.all(np.isfinite(pose.location))
+            and np.all(np.isfinite(pose.scale))):
+        raise PoseError(f"threat {threat_obj.name!r}: the pose solve gave no finite pose")
+    return tp
+
+
+# ---------------------------------------------------------------------------------------------------
+# Solve read-out
+# ---------------------------------------------------------------------------------------------------
+
+def solve_info(tp: ThreatPoses, seconds: float | None = None) -> dict:
+    """What the Pose panel shows of a solve: iterations, margins (cm), control terms before/after."""
+    s = tp.poses.sustained
+    frames = tp.analysis.data.frames
+    info = {
+        "threat": tp.threat_obj.name,
+        "frame": float(frames[tp.poses.impact_index]),
+        "iterations": int(s.balance.iterations),
+        "converged": bool(s.balance.success),
+        "margin_before_cm": float(s.margin_before_m) * 100.0,
+        "margin_after_cm": float(s.margin_after_m) * 100.0,
+        "controls_before": {k: float(v) for k, v in s.controls_before.items()},
+        "controls_after": {k: float(v) for k, v in s.controls_after.items()},
+        "warnings": "; ".join(tp.warnings),
+        "error": "",
+    }
+    if seconds is not None:
+        info["update_ms"] = seconds * 1e3
+    return info
+
+
+def _store_solve(action: bpy.types.Action, info: dict) -> None:
+    clean = {k: v for k, v in info.items() if not (isinstance(v, float) and not math.isfinite(v))}
+    action[SOLVE] = clean
+
+
+def _store_error(obj: bpy.types.Object, message: str) -> None:
+    action = preview_action(obj)
+    if action is None:
+        return
+    info = action[SOLVE].to_dict() if action.get(SOLVE) is not None else {}
+    info["error"] = message
+    action[SOLVE] = info
+
+
+# ---------------------------------------------------------------------------------------------------
+# Preview, update, end
+# ---------------------------------------------------------------------------------------------------
+
+@dataclass
+class PreviewResult:
+    """A preview made or updated: the poses, the preview action and the time it took."""
+
+    poses: ThreatPoses
+    action: bpy.types.Action
+    seconds_solve: float
+    seconds_write: float
+    info: dict = field(default_factory=dict)
+
+    @property
+    def armature(self) -> bpy.types.Object:
+        return self.poses.armature
+
+
+def preview_pose(threat_obj: bpy.types.Object, scene: bpy.types.Scene) -> PreviewResult:
+    """Show the sustained pose of ``threat_obj`` on its target armature at the impact frame.
+
+    Everything is computed before anything changes: on bad input a PoseError says why and the scene is
+    untouched.  The pose goes to a new action ``<original>.preview`` (assigned to the armature, one key
+    per channel at the impact frame), a previous preview of the armature is replaced, and the scene
+    frame is set to the impact frame.  Sections III-C and IV.
+    """
+    t0 = time.perf_counter()
+    tp = compute(threat_obj, scene)
+    t1 = time.perf_counter()
+    arm = tp.armature
+    original = tp.analysis.data.action
+    if is_previewing(arm):
+        end_preview(arm)
+    ad = arm.animation_data
+    if ad is None or ad.action != original:
+        raise PreviewError(f"armature {arm.name!r}: its active action is no longer {original.name!r}")
+    arm[PREVIEW_OF] = original.name
+    arm[PREVIEW_SLOT] = _slot_identifier(arm)
+    arm[PREVIEW_FAKE_USER] = bool(original.use_fake_user)
+    arm[PREVIEW_THREAT] = threat_obj.name
+    arm[PREVIEW_BASIS] = _basis_snapshot(arm).astype(float)
+    original.use_fake_user = True
+    pose = tp.poses.sustained.pose
+    action = _write_preview(arm, original, pose)
+    arm[PREVIEW_ACTION] = action.name
+    t2 = time.perf_counter()
+    info = solve_info(tp, (t1 - t0) + (t2 - t1))
+    _store_solve(action, info)
+    _SIGNATURES[arm.as_pointer()] = threat_signature(threat_obj)
+    # The reading of the user's motion stays valid while previewing: live updates start from it.
+    _ANALYSES[arm.as_pointer()] = (_analysis_key(arm, original, scene), tp.analysis)
+    scene.frame_set(int(round(float(pose.frames[0]))))
+    return PreviewResult(poses=tp, action=action, seconds_solve=t1 - t0, seconds_write=t2 - t1, info=info)
+
+
+def _write_preview(arm: bpy.types.Object, original: bpy.types.Action, pose: PoseChannels) -> bpy.types.Action:
+    from .action_io import write_action
+
+    start, end = (float(f) for f in original.frame_range)
+    action = write_action(arm, original.name + PREVIEW_SUFFIX, pose, assign=True)
+    action[ACTION_TAG] = arm.name
+    # Range checks made while previewing (impact frame inside the action) must see the user's motion.
+    action.use_frame_range = True
+    action.frame_start, action.frame_end = start, end
+    return action
+
+
+def end_preview(obj: bpy.types.Object) -> bpy.types.Action:
+    """Give ``obj`` its original action (and slot) back, delete the preview; returns the original.
+
+    PreviewError (nothing changed) when ``obj`` shows no preview or its original action is gone.
+    """
+    if not is_previewing(obj):
+        raise PreviewError(f"{getattr(obj, 'name', None)!r} shows no preview pose")
+    original = original_action(obj)
+    if original is None:
+        raise PreviewError(f"armature {obj.name!r}: its original action {obj[PREVIEW_OF]!r} is gone "
+                           "(deleted while previewing); the preview is left in place")
+    preview = preview_action(obj)
+    _assign(obj, original, str(obj.get(PREVIEW_SLOT, "")))
+    original.use_fake_user = bool(obj.get(PREVIEW_FAKE_USER, False))
+    if preview is not None and preview != original:
+        bpy.data.actions.remove(preview)
+    if obj.get(PREVIEW_BASIS) is not None:
+        _basis_restore(obj, obj[PREVIEW_BASIS])
+    for k in _OBJ_KEYS:
+        if k in obj:
+            del obj[k]
+    _SIGNATURES.pop(obj.as_pointer(), None)
+    return original
+
+
+# --- in-place update ---------------------------------------------------------------------------------
+
+_PLANS: dict[int, tuple] = {}
+
+
+def _plan(obj: bpy.types.Object, action: bpy.types.Action):
+    """(fcurves, bone index, column and kind per curve, rotation mode per bone) of the preview, cached."""
+    curves = compat.fcurves_of(action, obj)
+    modes = tuple(pb.rotation_mode for pb in obj.pose.bones)
+    key = (action.as_pointer(), obj.as_pointer(), len(curves), modes)
+    hit = _PLANS.get(action.as_pointer())
+    if hit is not None and hit[0] == key:
+        return hit[1:]
+    skel = skeleton_from_armature(obj)
+    index = {n: i for i, n in enumerate(skel.names)}
+    fcs, bones, cols, kinds = [], [], [], []
+    for fc in curves:
+        m = _PATH.match(fc.data_path)
+        if m is None:
+            continue
+        bone = index.get(re.sub(r"\\(.)", r"\1", m.group(1)))
+        if bone is None:
+            continue
+        fcs.append(fc)
+        bones.append(bone)
+        cols.append(fc.array_index)
+        kinds.append(m.group(2))
+    if len(_PLANS) > 16:
+        _PLANS.clear()
+    plan = (fcs, np.array(bones, int), np.array(cols, int), kinds, list(skel.rotation_modes))
+    _PLANS[action.as_pointer()] = (key, *plan)
+    return plan
+
+
+_MODE_OF_PATH = {"rotation_quaternion": "QUATERNION", "rotation_axis_angle": "AXIS_ANGLE"}
+
+
+def _curve_values(pose: PoseChannels, bones: np.ndarray, cols: np.ndarray, kinds: list[str],
+                  modes: list[str]) -> np.ndarray:
+    """The value of each planned curve for frame 0 of ``pose``, in each bone's own rotation mode."""
+    out = np.empty(len(kinds))
+    kinds_arr = np.array(kinds)
+    for kind, source in (("location", pose.location[0]), ("scale", pose.scale[0])):
+        sel = kinds_arr == kind
+        out[sel] = source[bones[sel], cols[sel]]
+    conv: dict[str, np.ndarray] = {}
+    for j in np.flatnonzero(~np.isin(kinds_arr, ("location", "scale"))):
+        b = bones[j]
+        mode = _MODE_OF_PATH.get(kinds[j]) or (modes[b] if modes[b] in EULER_MODES else "XYZ")
+        if mode not in conv:
+            conv[mode] = from_quaternions(pose.rotation[:1], mode)[0]
+        out[j] = conv[mode][b, cols[j]]
+    return out
+
+
+def update_preview(obj: bpy.types.Object, pose: PoseChannels, info: dict | None = None) -> bpy.types.Action:
+    """Rewrite the preview action's key values in place from ``pose`` (frame 0); no new action.
+
+    The cheap path of live mode: each F-Curve's single key gets the new value (and the pose's frame)
+    with ``foreach_set``; the action is then tagged for re-evaluation.  PreviewError if ``obj`` has no
+    preview or its preview action was edited (not one key per curve).
+    """
+    action = preview_action(obj)
+    if action is None:
+        raise PreviewError(f"{getattr(obj, 'name', None)!r} shows no preview pose: Preview Pose first")
+    fcs, bones, cols, kinds, modes = _plan(obj, action)
+    values = _curve_values(pose, bones, cols, kinds, modes)
+    if not np.all(np.isfinite(values)):
+        raise PreviewError(f"armature {obj.name!r}: the new pose is not finite; the preview is unchanged")
+    frame = float(pose.frames[0])
+    co = np.empty(2, dtype=np.float32)
+    co[0] = frame
+    for fc, v in zip(fcs, values, strict=True):
+        points = fc.keyframe_points
+        if len(points) != 1:
+            raise PreviewError(f"the preview action {action.name!r} was edited (curve {fc.data_path!r} "
+                               f"has {len(points)} keys): Preview Pose again")
+        co[1] = v
+        points.foreach_set("co", co)
+        points.foreach_set("handle_left", co)
+        points.foreach_set("handle_right", co)
+    action.update_tag()
+    obj.update_tag(refresh={"OBJECT", "DATA", "TIME"})
+    if info is not None:
+        _store_solve(action, info)
+    return action
+
+
+# ---------------------------------------------------------------------------------------------------
+# Live mode
+# ---------------------------------------------------------------------------------------------------
+
+_THREAT_PROPS = ("target", "speed", "radius", "mass", "size", "ttc", "impact_frame", "startle",
+                 "brace_offset", "target_region")
+_SIGNATURES: dict[int, tuple] = {}   # armature pointer -> inputs of its preview's last solve
+_REPORTED: set[str] = set()
+
+
+def threat_signature(threat_obj: bpy.types.Object) -> tuple:
+    """Everything of a threat Empty the pose depends on: its world matrix and its parameters."""
+    pg = threat_obj.anticipation_threat
+    vals = []
+    for name in _THREAT_PROPS:
+        v = getattr(pg, name)
+        vals.append(v.name if isinstance(v, bpy.types.ID) else v)
+    return (threat_obj.name, tuple(np.array(threat_obj.matrix_world, float).ravel()), tuple(vals))
+
+
+@dataclass
+class LiveResult:
+    """One live update of one armature's preview."""
+
+    armature: str
+    threat: str
+    seconds_solve: float = 0.0
+    seconds_write: float = 0.0
+    error: str = ""
+
+    @property
+    def seconds(self) -> float:
+        return self.seconds_solve + self.seconds_write
+
+
+def _updated_objects(depsgraph) -> set[str]:
+    names = set()
+    for u in depsgraph.updates:
+        ident = u.id
+        if isinstance(ident, bpy.types.Object):
+            names.add(ident.original.name)
+    return names
+
+
+def live_update(scene: bpy.types.Scene, depsgraph=None, force: bool = False) -> list[LiveResult]:
+    """Recompute and update in place the previews of ``scene`` whose threat changed.
+
+    With ``depsgraph`` only threats among its updates are considered (the handler's case); without it
+    every preview of the scene is checked.  A preview is recomputed when its threat's inputs differ from
+    the last solve's (always with ``force``).  Bad input (a PoseError) is recorded on the preview (the
+    Pose panel shows it) and the pose stays as it was.
+    """
+    updated = None
+    if depsgraph is not None:
+        updated = {n for n in _updated_objects(depsgraph) if is_threat(bpy.data.objects.get(n))}
+        if not updated:
+            return []
+    results = []
+    for arm in scene.objects:
+        if not is_previewing(arm):
+            continue
+        name = str(arm.get(PREVIEW_THREAT, ""))
+        if updated is not None and name not in updated:
+            continue
+        threat = previewed_threat(arm)
+        res = LiveResult(armature=arm.name, threat=name)
+        if threat is None:
+            res.error = f"the previewed threat {name!r} is gone"
+            _store_error(arm, res.error)
+            results.append(res)
+            continue
+        sig = threat_signature(threat)
+        if not force and _SIGNATURES.get(arm.as_pointer()) == sig:
+            continue
+        _SIGNATURES[arm.as_pointer()] = sig
+        t0 = time.perf_counter()
+        try:
+            if threat.anticipation_threat.target != arm:
+                raise PoseError(f"threat {name!r} no longer targets {arm.name!r}")
+            tp = compute(threat, scene)
+            t1 = time.perf_counter()
+            update_preview(arm, tp.poses.sustained.pose)
+            t2 = time.perf_counter()
+        except PoseError as exc:
+            res.error = str(exc)
+            _store_error(arm, res.error)
+            results.append(res)
+            continue
+        res.seconds_solve, res.seconds_write = t1 - t0, t2 - t1
+        _store_solve(preview_action(arm), solve_info(tp, res.seconds))
+        results.append(res)
+    return results
+
+
+def _report_once(exc: BaseException) -> None:
+    msg = f"{type(exc).__name__}: {exc}"
+    if msg not in _REPORTED:
+        _REPORTED.add(msg)
+        print(f"anticipation: live preview failed: {msg}", file=sys.stderr)
+
+
+@persistent
+def on_depsgraph_update(scene: bpy.types.Scene, depsgraph) -> None:
+    """``depsgraph_update_post`` handler: live updates of the previews; never raises."""
+    try:
+        if bpy.app.background and not LIVE_IN_BACKGROUND:
+            return
+        if not getattr(scene, "anticipation_live", False):
+            return
+        live_update(scene, depsgraph)
+    except Exception as exc:  # a handler must never raise: report once in the console
+        _report_once(exc)
+
+
+def on_live_toggle(scene: bpy.types.Scene, context) -> None:
+    """``Scene.anticipation_live`` update: switched on, bring every preview of the scene up to date."""
+    if not isinstance(scene, bpy.types.Scene):
+        scene = getattr(context, "scene", None)
+    if scene is None or not getattr(scene, "anticipation_live", False):
+        return
+    try:
+        live_update(scene)
+    except Exception as exc:
+        _report_once(exc)
+
+
+def live_property() -> bpy.types.Property:
+    """The ``Scene.anticipation_live`` property ("Live Preview")."""
+    return bpy.props.BoolProperty(
+        name="Live Preview", default=False, update=on_live_toggle,
+        description="Recompute the previewed sustained pose whenever its threat moves or its parameters "
+        "change (Sections III-C and IV)",
+    )
+
+
+def register_handler() -> None:
+    """Add :func:`on_depsgraph_update` to ``depsgraph_update_post`` (once)."""
+    handlers = bpy.app.handlers.depsgraph_update_post
+    if on_depsgraph_update not in handlers:
+        handlers.append(on_depsgraph_update)
+
+
+def unregister_handler() -> None:
+    """Remove the handler (also copies left by an earlier load of this module) and clear the caches."""
+    handlers = bpy.app.handlers.depsgraph_update_post
+    for h in list(handlers):
+        if h is on_depsgraph_update or (getattr(h, "__name__", "") == on_depsgraph_update.__name__
+                                        and getattr(h, "__module__", "") == __name__):
+            handlers.remove(h)
+    clear_cache()
+    _PLANS.clear()
+    _REPORTED.clear()
+
+
+__all__ = [
+    "LIVE_IN_BACKGROUND", "LiveResult", "PreviewError", "PreviewResult", "analysis_for", "compute",
+    "end_preview", "is_previewing", "last_solve", "live_property", "live_update", "on_depsgraph_update",
+    "original_action", "preview_action", "preview_pose", "previewed_threat", "register_handler",
+    "solve_info", "threat_signature", "unregister_handler", "update_preview",
+]
