@@ -4,6 +4,19 @@ Commands:
     rig IN.blend [--armature NAME] [--json OUT.json]
         Map the armature onto the paper's roles, print the role map, the scale, the per-frame COM
         support margin statistics and the planted feet.
+    pose IN.blend [--threat NAME] [--json OUT.json]
+        The threat's anticipation poses on its target armature: the sustained pose (rules and balance)
+        and the startle pose per mapped bone, the control terms before and after balance, COM, COM_des,
+        support margin and iterations (Sections III-B to IV).  Prints a short summary.
+    figure4 IN.blend -o FIG.png [--armature NAME] [--threat NAME] [--frame N] [--cell WxH]
+        Render the paper's Fig. 4 headless with Workbench: the origination pose, then rows of balanced
+        sustained poses as the threat's position (right to left), speed (slow to fast) and size (small to
+        large) change (Section III-C).  The threat is the file's threat Empty if it has one, else a
+        volleyball at the head from in front on a frame with both feet planted.  Saves nothing.
+    bake IN.blend -o OUT.blend [--armature NAME] [--threat NAME ...] [--new-threat KEY=VALUE,...] ...
+        [--no-physics] [--no-startle] [--report REPORT.json]
+        Bake each threat's anticipation (Sections V-A and V-B) into a new action on its armature, with
+        timeline markers and the threat's path, and save OUT.blend (the input is not modified).
 
 Errors are one line on stderr and a non-zero exit code; nothing is written on error.
 """
@@ -85,6 +98,281 @@ def cmd_rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def find_threat(name: str | None):
+    """The threat Empty named ``name``, or the only threat in the file; CliError otherwise."""
+    import bpy
+
+    from .properties.threat import is_threat
+
+    if name:
+        obj = bpy.data.objects.get(name)
+        if obj is None:
+            raise CliError(f"no object named {name!r} in the file")
+        if not is_threat(obj):
+            raise CliError(f"{name!r} is not a threat (an Empty made by Add Threat)")
+        return obj
+    threats = [o for o in bpy.data.objects if is_threat(o)]
+    if not threats:
+        raise CliError("the file has no threat: add one with Add Threat")
+    if len(threats) > 1:
+        names = ", ".join(sorted(o.name for o in threats))
+        raise CliError(f"the file has {len(threats)} threats ({names}): choose one with --threat NAME")
+    return threats[0]
+
+
+def _plain(value):
+    """``value`` with numpy scalars and arrays as Python numbers and lists (for JSON)."""
+    import numpy as np
+
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def format_pose_report(rep: dict) -> str:
+    """The short human-readable summary of a ``pose`` report."""
+    lines = [f"threat {rep['threat']!r} on {rep['armature']!r} (action {rep['action']!r}), impact at frame "
+             f"{rep['impact_frame']:g}" + ("" if rep.get("startle_frame") is None
+                                           else f", startle on frame {rep['startle_frame']:g}")]
+    conv = "converged" if rep.get("converged") else "did NOT converge"
+    m0, m1 = rep["support_margin_before_m"] * 100, rep["support_margin_after_m"] * 100
+    lines.append(f"balance: {rep['iterations']} iterations, {conv}; support margin {m0:+.1f} -> {m1:+.1f} cm")
+    before, after = rep["controls_before"], rep["controls_after"]
+    lines.append("controls (before -> after): " + ", ".join(
+        f"{k} {before[k]:.2f}->{after.get(k, float('nan')):.2f}" for k in before))
+    com, des = rep["com_after_m"], rep["com_des_m"]
+    lines.append(f"COM ({com[0]:.3f}, {com[1]:.3f}, {com[2]:.3f}) m, "
+                 f"COM_des ({des[0]:.3f}, {des[1]:.3f}, {des[2]:.3f}) m")
+    lines.append(f"sustained pose: {len(rep['sustained'])} mapped bones"
+                 + ("" if rep.get("startle") is None else f"; startle pose: {len(rep['startle'])} bones"))
+    return "\n".join(lines)
+
+
+def cmd_pose(args: argparse.Namespace) -> int:
+    """``pose``: the sustained and startle poses of a threat, as JSON (Sections III-B to IV)."""
+    import bpy
+
+    from .adapters.pose import PoseError, pose_report
+    from .adapters.preview import compute
+
+    open_blend(args.blend)
+    _ensure_registered()
+    obj = find_threat(args.threat)
+    try:
+        report = _plain(pose_report(compute(obj, bpy.context.scene)))
+        text = json.dumps(report, indent=1, allow_nan=False)
+    except PoseError as exc:
+        raise CliError(str(exc)) from None
+    except ValueError as exc:  # allow_nan=False: a non-finite number in the report
+        raise CliError(f"threat {obj.name!r}: the solve gave a non-finite value ({exc})") from None
+    for warning in report.get("warnings", []):
+        print(f"anticipation: warning: {warning}", file=sys.stderr)
+    print(format_pose_report(report))
+    if args.json:
+        Path(args.json).write_text(text)
+    return 0
+
+
+def _cell_size(text: str) -> tuple[int, int]:
+    """argparse type of ``--cell``: ``WIDTHxHEIGHT`` in pixels."""
+    import re
+
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels (e.g. 160x200), not {text!r}")
+    w, h = int(m.group(1)), int(m.group(2))
+    if not (32 <= w <= 2000 and 32 <= h <= 2000):
+        raise argparse.ArgumentTypeError(f"each side of a cell must be 32-2000 pixels, not {w}x{h}")
+    return w, h
+
+
+def cmd_figure4(args: argparse.Namespace) -> int:
+    """``figure4``: render the paper's Fig. 4 grid (Section III-C) to a PNG; the .blend is not saved."""
+    import bpy
+
+    from .adapters.figures import render_figure4
+    from .properties.threat import ThreatError, is_threat, target_armature
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".png":
+        raise CliError(f"the output must be a .png file, not {args.output!r}")
+    open_blend(args.blend)
+    _ensure_registered()
+    scene = bpy.context.scene
+    threat = find_threat(args.threat) if args.threat else None
+    if threat is None:
+        threats = [o for o in scene.objects if is_threat(o)]
+        if args.armature:
+            threats = [t for t in threats if t.anticipation_threat.target is not None
+                       and t.anticipation_threat.target.name == args.armature]
+        if len(threats) > 1:
+            names = ", ".join(sorted(t.name for t in threats))
+            raise CliError(f"the file has {len(threats)} threats ({names}): choose one with --threat NAME")
+        threat = threats[0] if threats else None
+    if args.armature or threat is None:
+        obj = find_armature(args.armature)
+    else:
+        try:
+            obj = target_armature(threat, scene)
+        except ThreatError as exc:
+            raise CliError(str(exc)) from None
+    if threat is not None and threat.anticipation_threat.target != obj:
+        raise CliError(f"threat {threat.name!r} does not target armature {obj.name!r}")
+    try:
+        fig = render_figure4(obj, scene, out, cell=args.cell, frame=args.frame, threat_obj=threat)
+    except ValueError as exc:  # FigureError, PoseError, RigError, ThreatError: a clear message
+        raise CliError(str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)) from None
+    for note in fig.notes:
+        print(f"anticipation: warning: {note}", file=sys.stderr)
+    n = sum(len(v) for v in fig.rows.values())
+    print(f"wrote {fig.path} ({fig.size[0]}x{fig.size[1]} px): the origination pose at frame {fig.frame:g} "
+          f"and {n} sustained poses of {fig.source}; solve {fig.solve_s:.1f} s, render {fig.render_s:.1f} s")
+    return 0
+
+
+#: The keys of ``bake --new-threat`` (azimuth/elevation in degrees, speed m/s, size 0..1, ttc s, frame).
+NEW_THREAT_KEYS: tuple[str, ...] = ("target", "azimuth", "elevation", "speed", "size", "ttc", "frame")
+
+
+def parse_new_threat(text: str) -> dict:
+    """The values of one ``--new-threat target=head,azimuth=0,...,frame=120``; CliError naming the bad
+    key or value.  ``frame`` (the impact frame) is required; the others default as in Add Threat."""
+    import math
+
+    from .core.threat import SPEED_HARD_RANGE, TARGET_REGIONS
+
+    where = f"--new-threat {text!r}"
+    spec: dict = {}
+    parts = [p.strip() for p in text.split(",")]
+    if not any(parts):
+        raise CliError(f"{where}: give KEY=VALUE pairs, e.g. target=head,azimuth=0,frame=120")
+    limits = {"azimuth": (-360.0, 360.0, "degrees"), "elevation": (-90.0, 90.0, "degrees"),
+              "speed": (*SPEED_HARD_RANGE, "m/s"), "size": (0.0, 1.0, ""), "ttc": (0.0, 5.0, "s")}
+    for part in parts:
+        key, eq, value = part.partition("=")
+        key, value = key.strip(), value.strip()
+        if not eq:
+            raise CliError(f"{where}: {part!r} is not KEY=VALUE")
+        if key not in NEW_THREAT_KEYS:
+            raise CliError(f"{where}: unknown key {key!r} (the keys are {', '.join(NEW_THREAT_KEYS)})")
+        if key in spec:
+            raise CliError(f"{where}: {key} is given twice")
+        if key == "target":
+            if value not in TARGET_REGIONS:
+                raise CliError(f"{where}: target={value!r} is not one of {', '.join(TARGET_REGIONS)}")
+            spec[key] = value
+            continue
+        try:
+            num = float(value)
+        except ValueError:
+            raise CliError(f"{where}: {key}={value!r} is not a number") from None
+        if not math.isfinite(num):
+            raise CliError(f"{where}: {key}={value!r} is not a finite number")
+        if key == "frame":
+            if not num.is_integer():
+                raise CliError(f"{where}: frame={value!r} must be a whole frame number")
+            spec[key] = int(num)
+            continue
+        lo, hi, unit = limits[key]
+        bad = not lo <= num <= hi or (key == "ttc" and num == 0.0)
+        if bad:
+            raise CliError(f"{where}: {key}={value} is outside {lo:g}..{hi:g}{' ' + unit if unit else ''}")
+        spec[key] = num
+    if "frame" not in spec:
+        raise CliError(f"{where}: frame=N (the impact frame) is required")
+    return spec
+
+
+def check_writable(path: str, what: str) -> Path:
+    """``path`` if a file can be written there (its folder exists and is writable); CliError otherwise."""
+    import os
+
+    p = Path(path)
+    if p.is_dir():
+        raise CliError(f"cannot write the {what} {path}: it is a folder")
+    parent = p.resolve().parent
+    if not parent.is_dir():
+        raise CliError(f"cannot write the {what} {path}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise CliError(f"cannot write the {what} {path}: permission denied")
+    return p
+
+
+def format_bake_report(rep: dict) -> str:
+    """One line per baked threat: its action, the phases' frames, balance and timings."""
+    frames = ", ".join(f"{k} {v}" for k, v in rep["frames"].items() if v is not None)
+    t = rep["timings_s"]
+    return (f"threat {rep['name']!r}: baked into {rep['action']!r} on {rep['armature']!r} ({frames}); "
+            f"balance {rep['balance']['iterations']} iterations; {t['total']:.2f} s (read {t['read']:.2f}, "
+            f"balance {t['balance']:.2f}, synthesis {t['synthesis']:.2f}, keys {t['keys']:.2f})")
+
+
+def cmd_bake(args: argparse.Namespace) -> int:
+    """``bake``: bake threats' anticipation into new actions and save the result (Sections V-A, V-B)."""
+    import bpy
+
+    from .adapters.bake import BakeError, bake_all, create_threat
+
+    specs = [parse_new_threat(s) for s in args.new_threat or []]
+    out = check_writable(args.output, "output file")
+    if args.report:
+        check_writable(args.report, "report")
+    open_blend(args.blend)
+    _ensure_registered()
+    arm = find_armature(args.armature)
+    scene = bpy.context.scene
+    names = list(dict.fromkeys(args.threat or []))
+    for name in names:
+        obj = bpy.data.objects.get(name)
+        if obj is None:
+            raise CliError(f"no threat named {name!r} in the file")
+        if scene.objects.get(name) is None:
+            raise CliError(f"threat {name!r} is not in the scene {scene.name!r}")
+    startle = False if args.no_startle else None
+    if not names and not specs:
+        from .properties.threat import scene_threats
+
+        others = sorted(t.name for t in scene_threats(scene) if t.anticipation_threat.target != arm)
+        if others:
+            print(f"anticipation: warning: not baked, not aimed at {arm.name!r}: {', '.join(others)}",
+                  file=sys.stderr)
+    try:
+        for text, spec in zip(args.new_threat or [], specs, strict=True):
+            try:
+                obj = create_threat(arm, scene, frame=spec["frame"], target=spec.get("target", "head"),
+                                    azimuth_deg=spec.get("azimuth", 0.0),
+                                    elevation_deg=spec.get("elevation", 0.0), speed=spec.get("speed"),
+                                    size=spec.get("size"), ttc=spec.get("ttc"), startle=not args.no_startle)
+            except BakeError as exc:
+                raise CliError(f"--new-threat {text!r}: {exc}") from None
+            names.append(obj.name)
+        results = bake_all(scene, armature=arm, threats=names or None, physics=False, startle=startle)
+    except BakeError as exc:
+        raise CliError(str(exc)) from None
+    reports = [r.report for r in results]
+    for rep in reports:
+        for warning in rep["warnings"]:
+            print(f"anticipation: warning: {rep['name']}: {warning}", file=sys.stderr)
+        print(format_bake_report(rep))
+    print("physics: off (--no-physics is the default until the dynamic response is implemented)")
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=str(out.resolve()), check_existing=False)
+    except RuntimeError as exc:
+        raise CliError(f"cannot write {args.output}: {str(exc).strip().splitlines()[-1]}") from None
+    print(f"wrote {args.output}")
+    if args.report:
+        doc = {"input": args.blend, "output": args.output, "armature": arm.name, "physics": False,
+               "threats": reports}
+        Path(args.report).write_text(json.dumps(_plain(doc), indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="anticipation",
                                 description="Anticipation: characters that see a hit coming.")
@@ -94,6 +382,38 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--armature", help="armature object name (needed when the file has several)")
     r.add_argument("--json", help="also write the report as JSON to this path")
     r.set_defaults(func=cmd_rig)
+    q = sub.add_parser("pose", help="a threat's sustained and startle poses, controls, COM and balance")
+    q.add_argument("blend", help="the .blend file to read")
+    q.add_argument("--threat", help="threat Empty name (needed when the file has several)")
+    q.add_argument("--json", help="write the report as JSON to this path")
+    q.set_defaults(func=cmd_pose)
+    f4 = sub.add_parser("figure4",
+                        help="render the paper's Fig. 4 grid (threat position, speed, size) to a PNG")
+    f4.add_argument("blend", help="the .blend file to read (it is not saved)")
+    f4.add_argument("-o", "--output", required=True, help="the PNG to write")
+    f4.add_argument("--armature", help="armature object name (needed when the file has several)")
+    f4.add_argument("--threat", help="threat Empty name: its impact frame and target (default: the file's "
+                    "only threat; with none, a volleyball at the head from in front)")
+    f4.add_argument("--frame", type=float, help="the impact frame (default: the threat's, else a frame with "
+                    "both feet planted)")
+    f4.add_argument("--cell", type=_cell_size, default=(240, 300), metavar="WxH",
+                    help="size of one picture in pixels (default 240x300)")
+    f4.set_defaults(func=cmd_figure4)
+    b = sub.add_parser("bake", help="bake threats' anticipation into new actions and save the file")
+    b.add_argument("blend", help="the .blend file to read")
+    b.add_argument("-o", "--output", required=True, help="the .blend file to write (not written on error)")
+    b.add_argument("--armature", help="armature object name (needed when the file has several)")
+    b.add_argument("--threat", action="append", metavar="NAME",
+                   help="bake this threat Empty (repeatable; default: every threat in the file)")
+    b.add_argument("--new-threat", action="append", metavar="KEY=VALUE,...",
+                   help="add and bake a threat: target=head|chest|pelvis|auto, azimuth (deg, 0 = from the "
+                   "front, +90 = from the left), elevation (deg), speed (m/s), size (0..1), ttc (s), "
+                   "frame (impact frame, required); saved as threat, threat.001, ...")
+    b.add_argument("--no-physics", action="store_true",
+                   help="kinematic bake only (the default until the physics response exists)")
+    b.add_argument("--no-startle", action="store_true", help="no startle before the sustained pose")
+    b.add_argument("--report", metavar="REPORT.json", help="write the phases, balance and timings as JSON")
+    b.set_defaults(func=cmd_bake)
     return p
 
 

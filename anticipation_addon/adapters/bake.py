@@ -1,0 +1,756 @@
+"""The non-destructive bake: a threat's anticipation written as a new action (Sections V-A and V-B).
+
+For one threat Empty and its target armature, :func:`bake_threat`
+
+* reads the armature's **source** action (the user's own: when the active action is already a bake
+  result, its source; a pose preview is ended first), maps and measures it (:func:`.analysis.analyse`);
+* times the anticipation (:func:`..core.timing.timing`, Fig. 6) inside the clip, computes the key poses
+  (:func:`.pose.threat_poses`: origination, startle and sustained pose with its balance, Sections III-B
+  to IV) and synthesises the motion from recognition to return (:func:`..core.synthesis.synthesize`);
+* writes a NEW action ``<source>.<threat>`` on the armature with one key per frame of the clip for every
+  bone (the source's channels outside the window, the synthesised ones inside), makes it the active
+  action (and slot), keeps the source with a fake user and never modifies its keys.  The startle and
+  sustained key frames carry exactly the key poses and are typed ``'KEYFRAME'``; the synthesised frames
+  between are ``'BREAKDOWN'`` (``'MOVING_HOLD'`` while the sustained pose is held);
+* puts timeline markers ``<threat>:recognize``, ``:startle`` (when used), ``:sustain``, ``:impact`` and
+  ``:return`` on the phases' frames;
+* keys the threat Empty along its predicted ballistic path (Section III-A) from recognition to impact
+  and on past it to the return (the kinematic bake hits nothing), in a new action ``<threat>.path``;
+  its location at the impact frame is the collision point.
+
+The report (``BakeResult.report``, also stored as JSON on the result action) gives every phase's marker
+frame, the Timing, the sustained pose's balance iterations and the wall-clock split (``time.perf_counter``)
+into ``read`` (mapping and measuring the whole source clip), ``balance`` (the key poses: rules and the
+Section IV balance search, :func:`..core.anticipation.anticipate`), ``synthesis`` (the window, with its
+per-frame balance, :func:`..core.synthesis.synthesize`) and ``keys`` (writing the action, key types,
+markers and the Empty's path).
+
+Baking again replaces the previous result, markers and path of the same threat instead of stacking them;
+:func:`clear_bake` restores the source action and removes them all.  The dynamic response (the physics
+issue) does not exist yet: ``physics=True`` is accepted, reported as not available, and the bake is
+kinematic.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from .. import compat
+from ..core.skeleton import PoseChannels
+from ..core.synthesis import Synthesis, synthesize
+from ..core.timing import Timing, TimingError, timing
+from ..properties.threat import ThreatError, is_threat, scene_threats, target_armature
+from .analysis import Analysis, analyse
+from .pose import PoseError, ThreatPoses, checked_threat, threat_poses
+from .rig import RigError, role_map_for, scene_fps
+
+#: Custom properties on a bake result action.
+SOURCE = "anticipation_source"                  # the source (original) action's name
+SOURCE_SLOT = "anticipation_source_slot"        # the source's slot identifier on the armature ('' on 4.2)
+SOURCE_FAKE_USER = "anticipation_source_fake_user"  # the source's use_fake_user before the first bake
+RESULT_THREAT = "anticipation_bake_threat"      # the threat Empty's name
+RESULT_ARMATURE = "anticipation_bake_armature"  # the armature's name
+REPORT = "anticipation_bake_report"             # the bake's report (JSON text), for the panel
+#: Custom properties on a threat's path action.
+PATH_OF = "anticipation_path_of"                # the threat Empty's name
+PATH_LOCATION = "anticipation_path_location"    # the Empty's location (collision point) before the path
+PATH_PREVIOUS = "anticipation_path_previous"    # the Empty's own action before the path ('' if none)
+PATH_SUFFIX = ".path"
+
+#: The phases that get a timeline marker ``<threat>:<phase>``, in time order.
+PHASES: tuple[str, ...] = ("recognize", "startle", "sustain", "impact", "return")
+#: Markers of later stages (the physics issue's release) are removed with ours on re-bake and clear.
+_ALL_MARKER_PHASES = PHASES + ("release",)
+
+PHYSICS_UNAVAILABLE = ("physics was requested but the dynamic response (the physics issue) is not "
+                       "implemented yet: the bake is kinematic only (as with --no-physics)")
+
+
+class BakeError(ValueError):
+    """A bake that cannot be made; the message says why.  Nothing was changed."""
+
+
+@dataclass
+class BakeResult:
+    """What :func:`bake_threat` made, and its report."""
+
+    threat_obj: bpy.types.Object
+    armature: bpy.types.Object
+    source: bpy.types.Action
+    action: bpy.types.Action
+    path_action: bpy.types.Action
+    timing: Timing
+    synthesis: Synthesis
+    poses: ThreatPoses
+    markers: dict[str, int]
+    report: dict = field(default_factory=dict)
+
+    @property
+    def warnings(self) -> list[str]:
+        return self.report.get("warnings", [])
+
+
+# ---------------------------------------------------------------------------------------------------
+# Source and results
+# ---------------------------------------------------------------------------------------------------
+
+def is_bake_result(action: bpy.types.Action | None) -> bool:
+    """Whether ``action`` is a bake result (it carries :data:`SOURCE`)."""
+    return action is not None and action.get(SOURCE) is not None
+
+
+def _slot_identifier(obj: bpy.types.Object) -> str:
+    ad = obj.animation_data
+    if not compat.HAS_SLOTTED_ACTIONS or ad is None or ad.action_slot is None:
+        return ""
+    return ad.action_slot.identifier
+
+
+def _assign(obj: bpy.types.Object, action: bpy.types.Action | None, slot_identifier: str = "") -> None:
+    if action is None:
+        if obj.animation_data is not None:
+            obj.animation_data.action = None
+        return
+    slot = None
+    if compat.HAS_SLOTTED_ACTIONS and slot_identifier:
+        slot = action.slots.get(slot_identifier)
+    compat.assign_action(obj, action, slot)
+
+
+def _previewing(arm: bpy.types.Object) -> bool:
+    try:
+        from .preview import is_previewing
+    except ImportError:  # the preview module is optional for the bake
+        return False
+    return is_previewing(arm)
+
+
+def _start_action(arm: bpy.types.Object) -> tuple[bpy.types.Action | None, str, bool]:
+    """(action, slot identifier, its fake-user flag) the armature's motion is read from: the active one,
+    or while a pose preview is shown the preview's original (with its flag from before the preview)."""
+    if _previewing(arm):
+        from .preview import PREVIEW_FAKE_USER, PREVIEW_SLOT, original_action
+
+        action = original_action(arm)
+        fake = bool(arm.get(PREVIEW_FAKE_USER, action.use_fake_user if action is not None else False))
+        return action, str(arm.get(PREVIEW_SLOT, "")), fake
+    ad = arm.animation_data
+    action = ad.action if ad is not None else None
+    return action, _slot_identifier(arm), bool(action.use_fake_user) if action is not None else False
+
+
+def source_of(arm: bpy.types.Object) -> tuple[bpy.types.Action, str, bool]:
+    """(source action, its slot identifier, its fake-user flag before any bake) of an armature.
+
+    The source is the user's own action: the active action, or the source of the active bake result
+    (then the slot and flag are the ones stored on the result).  BakeError when there is none.
+    """
+    action, slot, fake = _start_action(arm)
+    if action is None:
+        raise BakeError(f"armature {arm.name!r} has no action: import or assign the motion to bake on")
+    if is_bake_result(action):
+        name = str(action[SOURCE])
+        src = bpy.data.actions.get(name)
+        if src is None:
+            raise BakeError(f"armature {arm.name!r} shows the bake result {action.name!r} but its source "
+                            f"action {name!r} is gone: assign the original motion again")
+        return src, str(action.get(SOURCE_SLOT, "")), bool(action.get(SOURCE_FAKE_USER, False))
+    return action, slot, fake
+
+
+def results_of(source: bpy.types.Action, armature: bpy.types.Object | None = None,
+               threat_name: str | None = None) -> list[bpy.types.Action]:
+    """The bake results made from ``source`` (on ``armature``, for ``threat_name`` when given)."""
+    out = []
+    for act in bpy.data.actions:
+        if act.get(SOURCE) != source.name:
+            continue
+        if armature is not None and act.get(RESULT_ARMATURE) not in (None, armature.name):
+            continue
+        if threat_name is not None and act.get(RESULT_THREAT) != threat_name:
+            continue
+        out.append(act)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# The threat Empty's path
+# ---------------------------------------------------------------------------------------------------
+
+def path_action_of(threat_obj: bpy.types.Object) -> bpy.types.Action | None:
+    """The Empty's active action when it is the path a bake keyed for it, else None."""
+    ad = threat_obj.animation_data
+    act = ad.action if ad is not None else None
+    return act if act is not None and act.get(PATH_OF) is not None else None
+
+
+def _fcurve_location(action: bpy.types.Action, obj: bpy.types.Object, frame: float) -> np.ndarray | None:
+    loc = np.full(3, np.nan)
+    for fc in compat.fcurves_of(action, obj):
+        if fc.data_path == "location" and 0 <= fc.array_index < 3:
+            loc[fc.array_index] = fc.evaluate(frame)
+    return None if np.isnan(loc).any() else loc
+
+
+def _detach_path(threat_obj: bpy.types.Object, scene: bpy.types.Scene) -> tuple | None:
+    """Unassign the Empty's path action and put the Empty back on its collision point.
+
+    If the Empty was moved (re-aimed) since the path was last evaluated, its current location is kept:
+    it is the new collision point.  Returns what :func:`_reattach_path` needs to undo this, or None.
+    """
+    action = path_action_of(threat_obj)
+    if action is None:
+        return None
+    cur = np.array(threat_obj.location, float)
+    keyed_now = _fcurve_location(action, threat_obj, scene.frame_current)
+    stored = action.get(PATH_LOCATION)
+    point = np.array(stored, float) if stored is not None else cur
+    if keyed_now is not None and np.abs(keyed_now - cur).max() > 1e-5 * max(1.0, np.abs(cur).max()):
+        point = cur  # moved by hand (or re-aimed) after the bake: that is where the threat is now
+    slot = _slot_identifier(threat_obj)
+    previous = bpy.data.actions.get(str(action.get(PATH_PREVIOUS, "")))
+    _assign(threat_obj, previous)
+    threat_obj.location = point.tolist()
+    return (action, slot, cur)
+
+
+def _reattach_path(threat_obj: bpy.types.Object, state: tuple | None) -> None:
+    if state is None:
+        return
+    action, slot, loc = state
+    _assign(threat_obj, action, slot)
+    threat_obj.location = loc.tolist()
+
+
+def _remove_path(threat_obj: bpy.types.Object) -> None:
+    """Remove every path action made for this Empty (it keeps its current location)."""
+    for act in list(bpy.data.actions):
+        if act.get(PATH_OF) == threat_obj.name:
+            ad = threat_obj.animation_data
+            if ad is not None and ad.action == act:
+                _assign(threat_obj, bpy.data.actions.get(str(act.get(PATH_PREVIOUS, ""))))
+            bpy.data.actions.remove(act)
+
+
+def _world_to_location(obj: bpy.types.Object, world: np.ndarray) -> np.ndarray:
+    """(N, 3) ``location`` values that put ``obj``'s origin at world points ``world`` (units).
+
+    The parent part of the transform (``matrix_world @ matrix_basis^-1``) is taken as it is now; the
+    object's delta location is subtracted.
+    """
+    mw = np.array(obj.matrix_world, float)
+    mb = np.array(obj.matrix_basis, float)
+    parent = mw @ np.linalg.inv(mb)
+    inv = np.linalg.inv(parent)
+    local = world @ inv[:3, :3].T + inv[:3, 3]
+    return local - np.array(obj.delta_location, float)
+
+
+def write_path(threat_obj: bpy.types.Object, tp: ThreatPoses, t: Timing) -> bpy.types.Action:
+    """Key the Empty on its predicted ballistic path (Section III-A) in a new action ``<threat>.path``.
+
+    One linear key per frame from the last frame before recognition to the first frame after the
+    return: before the impact the path flown into the collision point, after it the same ballistic
+    path continued (nothing is hit in the kinematic bake).  The key at the impact frame is the collision
+    point.  The Empty's previous action (if any) is remembered and restored by :func:`clear_bake`.
+    """
+    threat = tp.threat
+    first = int(math.floor(t.recognize + 1e-9))
+    last = int(math.ceil(t.ret - 1e-9))
+    frames = np.arange(first, max(last, int(round(t.impact))) + 1, dtype=float)
+    tau = (t.impact - frames) / t.fps          # seconds before impact (negative after it)
+    world = threat.state_before(tau).position_units()
+    loc = _world_to_location(threat_obj, world)
+    ad = threat_obj.animation_data
+    previous = ad.action.name if ad is not None and ad.action is not None else ""
+    action = bpy.data.actions.new(threat_obj.name + PATH_SUFFIX)
+    action[PATH_OF] = threat_obj.name
+    action[PATH_LOCATION] = [float(v) for v in threat_obj.location]
+    action[PATH_PREVIOUS] = previous
+    writer = compat.FCurveWriter(action, threat_obj)
+    n = len(frames)
+    co = np.empty(2 * n, dtype=np.float32)
+    co[0::2] = frames
+    linear = bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items["LINEAR"].value
+    interp = np.full(n, linear, dtype=np.int32)
+    for k in range(3):
+        fc = writer.new("location", k, "Object Transforms")
+        fc.keyframe_points.add(n)
+        co[1::2] = loc[:, k]
+        fc.keyframe_points.foreach_set("co", co)
+        fc.keyframe_points.foreach_set("interpolation", interp)
+        fc.update()
+    compat.assign_action(threat_obj, action, writer.slot)
+    return action
+
+
+# ---------------------------------------------------------------------------------------------------
+# Markers
+# ---------------------------------------------------------------------------------------------------
+
+def marker_frames(t: Timing, syn: Synthesis) -> dict[str, int]:
+    """The integer frame of each phase's marker.
+
+    recognize and impact: the nearest frame; startle and sustain: the frames their poses are keyed on;
+    return: the first frame back on the mocap (``ceil`` of the return time).
+    """
+    out = {"recognize": int(round(t.recognize))}
+    if "startle" in syn.key_frames:
+        out["startle"] = int(syn.key_frames["startle"])
+    out["sustain"] = int(syn.key_frames["sustained"])
+    out["impact"] = int(round(t.impact))
+    out["return"] = int(math.ceil(t.ret - 1e-9))
+    return out
+
+
+def remove_markers(scene: bpy.types.Scene, threat_name: str) -> int:
+    """Remove the markers ``<threat>:<phase>`` of one threat; returns how many."""
+    names = {f"{threat_name}:{p}" for p in _ALL_MARKER_PHASES}
+    gone = [m for m in scene.timeline_markers if m.name in names]
+    for m in gone:
+        scene.timeline_markers.remove(m)
+    return len(gone)
+
+
+def put_markers(scene: bpy.types.Scene, threat_name: str, frames: dict[str, int]) -> None:
+    remove_markers(scene, threat_name)
+    for phase in PHASES:
+        if phase in frames:
+            scene.timeline_markers.new(f"{threat_name}:{phase}", frame=int(frames[phase]))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The bake
+# ---------------------------------------------------------------------------------------------------
+
+class _StartleOverride:
+    """Temporarily set the Empty's startle flag (restored on exit); ``None`` leaves it alone."""
+
+    def __init__(self, obj: bpy.types.Object, startle: bool | None) -> None:
+        self.pg = obj.anticipation_threat
+        self.value = startle
+        self.saved = None
+
+    def __enter__(self):
+        if self.value is not None and bool(self.pg.startle) != bool(self.value):
+            self.saved = bool(self.pg.startle)
+            self.pg.startle = bool(self.value)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.saved is not None:
+            self.pg.startle = self.saved
+
+
+def _clip_range(action: bpy.types.Action) -> tuple[float, float]:
+    start, end = action.frame_range
+    return float(math.ceil(start - 1e-4)), float(math.floor(end + 1e-4))
+
+
+def _timing_of(threat_obj: bpy.types.Object, ttc: float, startle: bool, fps: float, first: float,
+               last: float) -> Timing:
+    frame = float(threat_obj.anticipation_threat.impact_frame)
+    try:
+        return timing(frame, fps, ttc, startle=startle, first_frame=first, last_frame=last)
+    except TimingError as exc:
+        raise BakeError(f"threat {threat_obj.name!r}: {exc}") from None
+
+
+def _key_types(frames: np.ndarray, t: Timing, syn: Synthesis) -> np.ndarray:
+    """Keyframe type per frame: 'KEYFRAME' outside the window and on the key poses, 'BREAKDOWN' on
+    the synthesised frames, 'MOVING_HOLD' while the sustained pose is held."""
+    items = bpy.types.Keyframe.bl_rna.properties["type"].enum_items
+    key, brk, hold = (items[k].value for k in ("KEYFRAME", "BREAKDOWN", "MOVING_HOLD"))
+    out = np.full(len(frames), key, dtype=np.int32)
+    inside = (frames > t.recognize + 1e-6) & (frames < t.ret - 1e-6)
+    out[inside] = brk
+    sus = syn.key_frames["sustained"]
+    out[inside & (frames > sus) & (frames <= t.hold_end + 1e-6)] = hold
+    for f in syn.key_frames.values():
+        out[np.abs(frames - f) < 1e-6] = key
+    return out
+
+
+def _compose(clip: PoseChannels, syn: Synthesis, tp: ThreatPoses) -> tuple[PoseChannels, dict[str, float]]:
+    """The clip's channels with the synthesised window in place, and the key poses exactly on their
+    key frames.  Returns the channels and, per key pose, how far (rotation, degrees; location, metres)
+    the synthesis had left it (the balance and the feet's root shift move it slightly)."""
+    frames = np.asarray(clip.frames, float)
+    loc, rot, scl = clip.location.copy(), clip.rotation.copy(), clip.scale.copy()
+    idx = np.searchsorted(frames, syn.frames - 1e-6)
+    if not np.all(np.abs(frames[np.clip(idx, 0, len(frames) - 1)] - syn.frames) < 1e-6):
+        raise BakeError("the synthesised window is not on the clip's frames")
+    loc[idx], rot[idx], scl[idx] = syn.pose.location, syn.pose.rotation, syn.pose.scale
+    mpu = tp.analysis.model.metres_per_unit
+    drift = {}
+    keys = {"sustained": tp.poses.sustained.pose, "startle": tp.poses.startle}
+    for name, frame in syn.key_frames.items():
+        pose = keys.get(name)
+        if pose is None:
+            continue
+        i = int(np.argmin(np.abs(frames - frame)))
+        dots = np.abs(np.sum(rot[i] * pose.rotation[0], axis=-1)).clip(0.0, 1.0)
+        drift[f"{name}_deg"] = float(np.degrees(2 * np.arccos(dots)).max())
+        drift[f"{name}_m"] = float(np.abs(loc[i] - pose.location[0]).max() * mpu)
+        loc[i], rot[i], scl[i] = pose.location[0], pose.rotation[0], pose.scale[0]
+    return PoseChannels(frames.copy(), loc, rot, scl), drift
+
+
+def _set_key_types(action: bpy.types.Action, obj: bpy.types.Object, types: np.ndarray) -> None:
+    for fc in compat.fcurves_of(action, obj):
+        if len(fc.keyframe_points) == len(types):
+            fc.keyframe_points.foreach_set("type", types)
+
+
+def _check_threat(threat_obj: bpy.types.Object | None, scene: bpy.types.Scene) -> bpy.types.Object:
+    if not is_threat(threat_obj):
+        name = getattr(threat_obj, "name", None)
+        raise BakeError(f"{name!r} is not a threat (an Empty made by Add Threat)")
+    if scene.objects.get(threat_obj.name) is not threat_obj:
+        raise BakeError(f"threat {threat_obj.name!r} is not in scene {scene.name!r}")
+    try:
+        arm = target_armature(threat_obj, scene)
+    except ThreatError as exc:
+        raise BakeError(str(exc)) from None
+    try:
+        role_map_for(arm)
+    except RigError as exc:
+        raise BakeError(str(exc)) from None
+    return arm
+
+
+def bake_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene, physics: bool = False,
+                startle: bool | None = None, analysis: Analysis | None = None) -> BakeResult:
+    """Bake one threat's anticipation onto its target armature (Sections V-A and V-B).
+
+    Args:
+        threat_obj: the threat Empty (its target armature is the character).
+        scene: the scene (frame rate, markers).
+        physics: the dynamic response after the impact; not implemented yet (reported in the warnings,
+            the bake stays kinematic).
+        startle: force the startle on or off; ``None`` uses the threat's own setting.
+        analysis: a previous :func:`.analysis.analyse` of the same armature's source action, to reuse.
+
+    Raises BakeError (nothing changed) on a bad threat or rig, or an impact too close to the clip's start
+    for the TTC (the message says how much time there is).
+    """
+    t_start = time.perf_counter()
+    arm = _check_threat(threat_obj, scene)
+    source, source_slot, fake_user = source_of(arm)
+    fps = scene_fps(scene)
+    first, last = _clip_range(source)
+    pg = threat_obj.anticipation_threat
+    use_startle = bool(pg.startle) if startle is None else bool(startle)
+    # The cheap checks first, before anything is changed.
+    from ..core.threat import clamp_ttc
+
+    _timing_of(threat_obj, clamp_ttc(pg.ttc)[0], use_startle, fps, first, last)
+
+    # Read from the source: make it active for the read; undone if anything fails.
+    ad = arm.animation_data
+    before = (ad.action if ad is not None else None, _slot_identifier(arm))
+    frame_before = (scene.frame_current, scene.frame_subframe)
+    _assign(arm, source, source_slot)
+    path_state = _detach_path(threat_obj, scene)
+    scene.frame_set(frame_before[0], subframe=frame_before[1])
+    warnings: list[str] = []
+    try:
+        with _StartleOverride(threat_obj, startle):
+            try:
+                threat, _ = checked_threat(threat_obj, scene)
+                if analysis is None or analysis.obj != arm or analysis.data.action != source:
+                    analysis = analyse(arm, scene)
+            except (PoseError, RigError) as exc:
+                raise BakeError(str(exc)) from None
+            t_read = time.perf_counter()
+            frames = analysis.data.frames
+            tm = _timing_of(threat_obj, threat.ttc, use_startle, analysis.fps, float(frames[0]),
+                            float(frames[-1]))
+            try:
+                tp = threat_poses(threat_obj, scene, analysis)
+            except PoseError as exc:
+                raise BakeError(str(exc)) from None
+        t_poses = time.perf_counter()
+        syn = synthesize(analysis.model, analysis.data.pose, analysis.world, analysis.fps, tp.poses, tm,
+                         analysis.support.planted, analysis.support.ground)
+        t_syn = time.perf_counter()
+        pose, drift = _compose(analysis.data.pose, syn, tp)
+    except BaseException:
+        _reattach_path(threat_obj, path_state)
+        _assign(arm, *before)
+        scene.frame_set(frame_before[0], subframe=frame_before[1])
+        raise
+    if use_startle and "startle" not in syn.key_frames:
+        warnings.append("no room for a startle between recognition and the sustained pose: none keyed")
+    if physics:
+        warnings.append(PHYSICS_UNAVAILABLE)
+
+    # ---- Write: from here on the scene changes.
+    if _previewing(arm):
+        from .preview import end_preview
+
+        end_preview(arm)
+        _assign(arm, source, source_slot)
+    for old in results_of(source, arm, threat_obj.name):
+        bpy.data.actions.remove(old)
+    _remove_path(threat_obj)
+    name = f"{source.name}.{threat_obj.name}"
+    action = _write_result(arm, name, pose, tm, syn)
+    action[SOURCE] = source.name
+    action[SOURCE_SLOT] = source_slot
+    action[SOURCE_FAKE_USER] = fake_user
+    action[RESULT_THREAT] = threat_obj.name
+    action[RESULT_ARMATURE] = arm.name
+    if action.name != name:
+        warnings.append(f"an action named {name!r} that is not a bake result exists: the result is "
+                        f"{action.name!r}")
+    source.use_fake_user = True
+    markers = marker_frames(tm, syn)
+    put_markers(scene, threat_obj.name, markers)
+    path = write_path(threat_obj, tp, tm)
+    scene.frame_set(frame_before[0], subframe=frame_before[1])
+    t_end = time.perf_counter()
+
+    warnings = tp.warnings + warnings
+    lo, hi = tm.window
+    compute = t_end - t_start
+    report = {
+        "name": threat_obj.name,
+        "armature": arm.name,
+        "source_action": source.name,
+        "action": action.name,
+        "path_action": path.name,
+        "fps": float(analysis.fps),
+        "physics": False,
+        "startle": "startle" in syn.key_frames,
+        "frames": {p: markers.get(p) for p in PHASES},
+        "timing": {k: (None if v is None else float(v)) for k, v in tm.as_dict().items()},
+        "window": [int(lo), int(hi)],
+        "key_frames": {k: int(v) for k, v in syn.key_frames.items()},
+        "support_side": syn.support_side,
+        "balance": {"iterations": int(tp.poses.sustained.balance.iterations),
+                    "converged": bool(tp.poses.sustained.balance.success),
+                    "margin_after_m": float(tp.poses.sustained.margin_after_m),
+                    "synthesis_margin_min_m": _nanmin(syn.margin_m),
+                    **{k: float(v) for k, v in syn.stats.items()}},
+        "key_pose_drift": drift,
+        "timings_s": {"read": t_read - t_start, "balance": t_poses - t_read, "synthesis": t_syn - t_poses,
+                      "keys": t_end - t_syn, "total": compute},
+        # Clip seconds of the baked window per compute second: the whole bake, and without reading the clip.
+        "realtime_factor": _rate((hi - lo + 1) / analysis.fps, compute),
+        "realtime_factor_without_read": _rate((hi - lo + 1) / analysis.fps, t_end - t_read),
+        "warnings": warnings,
+    }
+    report = _finite(report)
+    action[REPORT] = json.dumps(report)
+    return BakeResult(threat_obj=threat_obj, armature=arm, source=source, action=action, path_action=path,
+                      timing=tm, synthesis=syn, poses=tp, markers=markers, report=report)
+
+
+def _rate(seconds: float, compute: float) -> float | None:
+    return seconds / compute if compute > 0 else None
+
+
+def _finite(value):
+    """``value`` (nested dicts and lists) with non-finite floats as None, for JSON and ID properties."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _nanmin(a: np.ndarray) -> float | None:
+    a = np.asarray(a, float)
+    return float(np.nanmin(a)) if np.isfinite(a).any() else None
+
+
+def _write_result(arm: bpy.types.Object, name: str, pose: PoseChannels, tm: Timing,
+                  syn: Synthesis) -> bpy.types.Action:
+    from .action_io import write_action
+
+    action = write_action(arm, name, pose, assign=True)
+    _set_key_types(action, arm, _key_types(np.asarray(pose.frames, float), tm, syn))
+    return action
+
+
+def _resolve_threats(scene: bpy.types.Scene, armature: bpy.types.Object | None,
+                     threats: Iterable | None) -> list[bpy.types.Object]:
+    if threats is None:
+        found = [t for t in scene_threats(scene)
+                 if armature is None or t.anticipation_threat.target == armature]
+        if not found:
+            where = f" aimed at {armature.name!r}" if armature is not None else ""
+            raise BakeError(f"no threat{where} in scene {scene.name!r}: add one with Add Threat")
+        return sorted(found, key=lambda o: o.name)
+    out = []
+    for t in threats:
+        obj = bpy.data.objects.get(t) if isinstance(t, str) else t
+        if obj is None:
+            raise BakeError(f"no object named {t!r} in the file")
+        if not is_threat(obj):
+            raise BakeError(f"{obj.name!r} is not a threat (an Empty made by Add Threat)")
+        if armature is not None and obj.anticipation_threat.target != armature:
+            tgt = obj.anticipation_threat.target
+            raise BakeError(f"threat {obj.name!r} aims at {getattr(tgt, 'name', None)!r}, not at "
+                            f"{armature.name!r}")
+        if obj not in out:
+            out.append(obj)
+    if not out:
+        raise BakeError("no threat to bake")
+    return out
+
+
+def bake_all(scene: bpy.types.Scene, armature: bpy.types.Object | None = None,
+             threats: Iterable | None = None, physics: bool = False, startle: bool | None = None,
+             progress: Callable[[int, int], None] | None = None) -> list[BakeResult]:
+    """Bake several threats (Empties or names); by default every threat of ``scene`` (aimed at
+    ``armature`` when given), in name order.  ``progress(done, total)`` is called after each threat.
+
+    Every threat is checked (target, rig, timing) before the first is baked, so a bad one changes
+    nothing.  Threats on the same armature each get their own result action from the same source; the
+    last one baked is the active action.
+    """
+    objs = _resolve_threats(scene, armature, threats)
+    fps = scene_fps(scene)
+    from ..core.threat import clamp_ttc
+
+    for obj in objs:
+        arm = _check_threat(obj, scene)
+        source = source_of(arm)[0]
+        pg = obj.anticipation_threat
+        use_startle = bool(pg.startle) if startle is None else bool(startle)
+        _timing_of(obj, clamp_ttc(pg.ttc)[0], use_startle, fps, *_clip_range(source))
+    results: list[BakeResult] = []
+    cache: dict[int, Analysis] = {}
+    for k, obj in enumerate(objs):
+        arm = obj.anticipation_threat.target
+        res = bake_threat(obj, scene, physics=physics, startle=startle, analysis=cache.get(arm.as_pointer()))
+        cache[arm.as_pointer()] = res.poses.analysis
+        results.append(res)
+        if progress is not None:
+            progress(k + 1, len(objs))
+    by_arm: dict[str, list[BakeResult]] = {}
+    for r in results:
+        by_arm.setdefault(r.armature.name, []).append(r)
+    for arm_name, mine in by_arm.items():
+        if len(mine) > 1:
+            names = ", ".join(r.threat_obj.name for r in mine)
+            note = (f"{len(mine)} threats were baked on {arm_name!r} ({names}), each into its own action "
+                    f"from {mine[-1].source.name!r}; the active one is {mine[-1].action.name!r}")
+            for r in mine:
+                r.report["warnings"].append(note)
+    return results
+
+
+# ---------------------------------------------------------------------------------------------------
+# New threats (the CLI's --new-threat)
+# ---------------------------------------------------------------------------------------------------
+
+def create_threat(arm: bpy.types.Object, scene: bpy.types.Scene, *, frame: int, target: str = "head",
+                  azimuth_deg: float = 0.0, elevation_deg: float = 0.0, speed: float | None = None,
+                  size: float | None = None, ttc: float | None = None, startle: bool = True,
+                  name: str = "threat") -> bpy.types.Object:
+    """A new threat Empty aimed at ``arm`` as Add Threat makes it (Section III-A), named ``name``
+    (``threat``, ``threat.001``, ...) in the "Anticipation Threats" collection.
+
+    ``frame`` is the impact frame; azimuth and elevation (degrees) are relative to the character's
+    facing at that frame as read from its source action (0 = from straight in front, +90 = from its
+    left); ``speed`` m/s, ``size`` 0..1 (sets radius and mass), ``ttc`` s.  BakeError (nothing
+    created) when the frame is outside the clip or the threat cannot be aimed.
+    """
+    from ..core import threat as core_threat
+    from ..operators.threat import threat_collection
+    from ..properties.threat import aim_object
+
+    source, slot, _ = source_of(arm)
+    first, last = _clip_range(source)
+    if not first <= frame <= last:
+        raise BakeError(f"frame={frame} is outside the clip {source.name!r} of {arm.name!r} "
+                        f"(frames {first:g}-{last:g})")
+    ad = arm.animation_data
+    before = (ad.action if ad is not None else None, _slot_identifier(arm))
+    cur = (scene.frame_current, scene.frame_subframe)
+    _assign(arm, source, slot)  # aim relative to the user's motion, not a previous bake
+    obj = bpy.data.objects.new(name, None)
+    obj.empty_display_type = "SPHERE"
+    threat_collection(scene).objects.link(obj)
+    try:
+        pg = obj.anticipation_threat
+        pg.target = arm
+        if size is not None:
+            pg.size = float(size)
+        pg.speed = core_threat.DEFAULT_SPEED if speed is None else float(speed)
+        pg.ttc = core_threat.DEFAULT_TTC if ttc is None else float(ttc)
+        pg.startle = bool(startle)
+        pg.target_region = target
+        pg.impact_frame = int(frame)
+        pg.azimuth, pg.elevation = math.radians(azimuth_deg), math.radians(elevation_deg)
+        pg.is_threat = True  # last, so that the update callbacks do not re-aim on every assignment
+        pg.status = aim_object(obj, scene)
+    except (ThreatError, ValueError, TypeError) as exc:
+        bpy.data.objects.remove(obj)
+        raise BakeError(f"cannot aim the new threat: {exc}") from None
+    finally:
+        _assign(arm, *before)
+        scene.frame_set(cur[0], subframe=cur[1])
+    return obj
+
+
+# ---------------------------------------------------------------------------------------------------
+# Clear
+# ---------------------------------------------------------------------------------------------------
+
+def clear_bake(arm: bpy.types.Object, scene: bpy.types.Scene) -> dict:
+    """Undo the bakes on ``arm``: the source action (and slot, fake-user flag) back as the active action,
+    every result made from it on ``arm`` removed, with their markers and their threats' path actions
+    (the Empties go back to their collision points).  BakeError when there is nothing to clear."""
+    if arm is None or arm.type != "ARMATURE":
+        raise BakeError(f"{getattr(arm, 'name', None)!r} is not an armature")
+    source, slot, fake_user = source_of(arm)
+    results = results_of(source, arm)
+    if not results:
+        raise BakeError(f"armature {arm.name!r} has no baked anticipation (from action {source.name!r})")
+    active = arm.animation_data.action if arm.animation_data else None
+    if is_bake_result(active):
+        _assign(arm, source, slot)
+    source.use_fake_user = fake_user
+    threats = sorted({str(r.get(RESULT_THREAT, "")) for r in results} - {""})
+    names = [r.name for r in results]
+    for r in results:
+        bpy.data.actions.remove(r)
+    cleared_paths = []
+    for tname in threats:
+        remove_markers(scene, tname)
+        obj = bpy.data.objects.get(tname)
+        if obj is not None:
+            state = _detach_path(obj, scene)
+            if state is not None:
+                cleared_paths.append(state[0].name)
+            _remove_path(obj)
+    scene.frame_set(scene.frame_current, subframe=scene.frame_subframe)
+    return {"armature": arm.name, "action": source.name, "removed": names, "threats": threats,
+            "paths": cleared_paths}
+
+
+def last_report(action: bpy.types.Action | None) -> dict | None:
+    """The report stored on a bake result action (None for any other action)."""
+    if not is_bake_result(action) or action.get(REPORT) is None:
+        return None
+    try:
+        return json.loads(str(action[REPORT]))
+    except ValueError:
+        return None
+
+
+__all__ = ["BakeError", "BakeResult", "bake_all", "bake_threat", "clear_bake", "create_threat",
+           "is_bake_result", "last_report", "marker_frames", "results_of", "source_of", "write_path"]

@@ -1,0 +1,991 @@
+"""The paper's figures rendered headless with Workbench: the Fig. 4 grid and a Fig. 2 / Fig. 5 comparison.
+
+* :func:`render_figure4` (Fig. 4, Section III-C): the origination pose alone on the left, then three rows
+  of balanced sustained poses as one threat parameter changes: the threat's position from the
+  character's right to its left (azimuth -60..+60 degrees), its speed from slow to fast (lean, Section
+  III-C-1) and its size from small to large (turn, recoil and block, Sections III-C-2..4).  Each threat is
+  drawn as a sphere of its radius where it is a short time before the impact, on its approach line, with
+  the line behind it, so the reader sees where it comes from.
+* :func:`render_balance_figure` (Figs. 2 and 5, Section IV): the origination pose (blue), the rules' pose
+  before balance (yellow) and the balanced sustained pose (orange) side by side, each with the support
+  polygon and the ground-projected centre of mass.
+
+Nothing of the user's is changed.  Each pose is shown by giving the armature a temporary action
+(:func:`posed`: ``write_action(..., assign=True)``, then the user's action and slot are assigned back and
+the temporary action is deleted).  The character is drawn from that evaluated pose: as a snapshot of the
+meshes bound to the armature (Armature modifier or parenting) when the file has any, else as capsules
+around the mapped bones (with a nose, so the head's turn shows).  Everything rendered lives in a scene of
+its own ("Anticipation Figure") with its own camera, world and floor; the scene and every datablock made
+for the figure are removed afterwards, also on error.  Colours are Workbench object colours.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from .. import compat
+from ..core import threat as core_threat
+from ..core.anticipation import AnticipationPoses, anticipate, lookahead_frames
+from ..core.fk import world_matrices
+from ..core.skeleton import PoseChannels
+from ..core.threat import Threat
+from . import render
+from .action_io import write_action
+from .analysis import Analysis, analyse
+
+#: Colours (linear RGBA, Workbench object colours; the "Standard" view transform shows them as given).
+BLUE = (0.16, 0.36, 0.85, 1.0)        # origination pose (Fig. 2)
+YELLOW = (0.95, 0.78, 0.12, 1.0)      # rules' pose before balance (Figs. 2, 5)
+ORANGE = (0.95, 0.42, 0.06, 1.0)      # balanced sustained pose (Figs. 2, 4, 5)
+THREAT_RED = (0.80, 0.06, 0.06, 0.55)    # see-through: hands and face behind it stay visible
+PATH_GREY = (0.30, 0.30, 0.32, 1.0)
+NOSE_GREY = (0.12, 0.12, 0.14, 1.0)
+SECOND_MATERIAL_SHADE = 0.3                  # a mesh's other materials (face, clothes): a dark shade
+FLOOR_GREY = (0.95, 0.95, 0.93, 1.0)
+FLOOR_MARGIN_M = 0.3                          # the floor disc reaches this far beyond the feet
+POLYGON_GREEN = (0.20, 0.62, 0.30, 1.0)
+COM_BLACK = (0.02, 0.02, 0.02, 1.0)
+COM_DES_MAGENTA = (0.75, 0.10, 0.65, 1.0)
+TEXT_COLOR = (0.02, 0.02, 0.02, 1.0)
+WORLD_COLOR = (1.0, 1.0, 1.0)
+
+#: Fig. 4's rows (Section III-C): azimuth (deg, 0 = in front, + = from the character's left), speed (m/s)
+#: and size (0..1, :mod:`..core.threat`).
+AZIMUTHS_DEG: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
+SPEEDS_M_S: tuple[float, ...] = (10.0, 17.0, 23.0, 26.0, 30.0)
+SIZES: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+#: The threat is drawn where it is this long before the impact (so faster threats are drawn farther out).
+LEAD_S: float = 0.02
+#: ... and the line behind it (its approach path) covers this much more time.
+TRAIL_S: float = 0.08
+#: The camera: azimuth from the character's facing (+ = toward its left) and elevation, degrees.
+FIG4_VIEW: tuple[float, float] = (15.0, 18.0)
+FIG2_VIEW: tuple[float, float] = (62.0, 22.0)
+#: A double-support phase at least this long (s) is a stance: :func:`default_frame` prefers the first one.
+STANCE_S: float = 0.25
+TEMP_ACTION = "Anticipation Figure Pose"
+FIG4_LEGEND = ("Fig. 4: anticipation as the\nthreat changes (Sec. III-C)\n\n"
+               "blue: origination pose\n(mocap, both feet planted)\n"
+               "orange: sustained pose\n(rules + balance)\n"
+               "red: the threat {lead_ms:.0f} ms\nbefore the impact\n\n"
+               "rows: position (right to\nleft), speed, size")
+#: Workbench studio light: "paint.sl" lights a floor seen almost edge-on (0.82 of white, 0.57 by default).
+STUDIO_LIGHT = "paint.sl"
+SCENE_NAME = "Anticipation Figure"
+
+#: Capsule radii (metres for a 1.75 m character; scaled with the character's height) per role.
+ROLE_RADIUS_M: dict[str, float] = {
+    "pelvis": 0.095, "waist": 0.10, "back": 0.115, "neck": 0.045, "head": 0.095,
+    "clavicle": 0.035, "shoulder": 0.048, "elbow": 0.040, "wrist": 0.036,
+    "hip": 0.072, "knee": 0.052, "ankle": 0.036, "toe": 0.024,
+}
+_SPINE = ("pelvis", "waist", "back", "neck", "head")
+
+
+class FigureError(ValueError):
+    """A figure that cannot be made; the message says why (nothing was changed)."""
+
+
+# --------------------------------------------------------------------------------------------------------
+# Posing the armature without touching the user's action
+# --------------------------------------------------------------------------------------------------------
+
+@contextmanager
+def posed(obj: bpy.types.Object, pose: PoseChannels):
+    """Show ``pose`` (F = 1, every bone) on ``obj`` inside the ``with`` block; the user's action is untouched.
+
+    A temporary action holding the pose is assigned (its single key per channel holds on every frame) and
+    the depsgraph is updated; on exit the user's action and slot are assigned back exactly and the
+    temporary action is deleted, also when the block raises.
+    """
+    ad = obj.animation_data
+    had_ad = ad is not None
+    saved_action = ad.action if had_ad else None
+    saved_slot = ad.action_slot if had_ad and compat.HAS_SLOTTED_ACTIONS else None
+    tmp = write_action(obj, TEMP_ACTION, pose, assign=True)
+    try:
+        bpy.context.view_layer.update()
+        yield obj
+    finally:
+        ad = obj.animation_data
+        if had_ad:
+            ad.action = saved_action
+            if saved_slot is not None and ad.action_slot != saved_slot:
+                ad.action_slot = saved_slot
+        elif ad is not None:
+            obj.animation_data_clear()
+        bpy.data.actions.remove(tmp)
+        bpy.context.view_layer.update()
+
+
+def pose_world_matrices(obj: bpy.types.Object, names: Sequence[str]) -> np.ndarray:
+    """(B, 4, 4) world matrices of ``obj``'s evaluated pose bones, in ``names`` order."""
+    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    bones = ev.pose.bones
+    buf = np.empty(len(bones) * 16, dtype=np.float32)
+    bones.foreach_get("matrix", buf)
+    mats = buf.reshape(-1, 4, 4).transpose(0, 2, 1).astype(float)  # RNA matrices are column-major
+    order = {pb.name: i for i, pb in enumerate(bones)}
+    return np.array(ev.matrix_world, float) @ mats[[order[n] for n in names]]
+
+
+def bound_meshes(obj: bpy.types.Object, scene: bpy.types.Scene) -> list[bpy.types.Object]:
+    """Renderable meshes of ``scene`` that follow ``obj``'s pose (an Armature modifier on it, or parented)."""
+    out = []
+    for o in scene.objects:
+        if o.type != "MESH" or o.hide_render:
+            continue
+        deformed = any(m.type == "ARMATURE" and m.object == obj and m.show_render for m in o.modifiers)
+        p, parented = o.parent, False
+        while p is not None:
+            parented = parented or p == obj
+            p = p.parent
+        if deformed or parented:
+            out.append(o)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------
+# Geometry (numpy): capsules, spheres, the floor
+# --------------------------------------------------------------------------------------------------------
+
+def _capsule_template(seg: int, rings: int) -> tuple[np.ndarray, np.ndarray, list[tuple[int, ...]]]:
+    """Unit capsule: (V, 3) points on the unit sphere split at the equator, (V,) top flags, faces."""
+    phis = np.concatenate([np.linspace(-np.pi / 2, 0.0, rings + 1)[1:],
+                           np.linspace(0.0, np.pi / 2, rings + 1)[:-1]])
+    top_ring = np.concatenate([np.zeros(rings, bool), np.ones(rings, bool)])
+    ang = np.linspace(0.0, 2 * np.pi, seg, endpoint=False)
+    pts = [np.array([[0.0, 0.0, -1.0]])]
+    top = [np.array([False])]
+    for phi, t in zip(phis, top_ring, strict=True):
+        pts.append(np.column_stack([np.cos(phi) * np.cos(ang), np.cos(phi) * np.sin(ang),
+                                    np.full(seg, np.sin(phi))]))
+        top.append(np.full(seg, t))
+    pts.append(np.array([[0.0, 0.0, 1.0]]))
+    top.append(np.array([True]))
+    faces: list[tuple[int, ...]] = [(0, 1 + (i + 1) % seg, 1 + i) for i in range(seg)]
+    n_rings = len(phis)
+    for k in range(n_rings - 1):
+        a, b = 1 + k * seg, 1 + (k + 1) * seg
+        faces += [(a + i, a + (i + 1) % seg, b + (i + 1) % seg, b + i) for i in range(seg)]
+    last, apex = 1 + (n_rings - 1) * seg, 1 + n_rings * seg
+    faces += [(last + i, last + (i + 1) % seg, apex) for i in range(seg)]
+    return np.concatenate(pts), np.concatenate(top), faces
+
+
+_TEMPLATE = _capsule_template(18, 5)
+
+
+def capsules(a: np.ndarray, b: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, list[tuple[int, ...]]]:
+    """Vertices (V, 3) and faces of capsules of radius ``r`` (N,) around segments ``a``-``b`` (N, 3).
+
+    A zero-length segment gives a sphere.  Vectorised over the segments.
+    """
+    a, b = np.atleast_2d(np.asarray(a, float)), np.atleast_2d(np.asarray(b, float))
+    r = np.broadcast_to(np.asarray(r, float), (len(a),))
+    axis = b - a
+    length = np.linalg.norm(axis, axis=1)
+    z = np.where(length[:, None] > 1e-12, axis / np.maximum(length, 1e-300)[:, None], [0.0, 0.0, 1.0])
+    helper = np.where(np.abs(z[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    x = np.cross(z, helper)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    unit_pts, top, faces = _TEMPLATE
+    local = unit_pts[None] * r[:, None, None]                       # (N, V, 3)
+    local[:, :, 2] += np.where(top[None], length[:, None], 0.0)
+    basis = np.stack([x, y, z], axis=1)                              # (N, 3, 3): rows are the axes
+    verts = a[:, None, :] + np.einsum("nvk,nkj->nvj", local, basis)
+    nv = len(unit_pts)
+    all_faces = [tuple(i + k * nv for i in f) for k in range(len(a)) for f in faces]
+    return verts.reshape(-1, 3), all_faces
+
+
+def _role_chain(model, role: str) -> list[int]:
+    return [model.skeleton.index(b) for b in model.role_map.get(role, [])]
+
+
+def body_segments(model, world: np.ndarray, nose_local: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, float] | None]:
+    """Capsules (a, b, radius; world units) of a mannequin on the mapped bones of one pose (B, 4, 4).
+
+    The spine is a polyline through every pelvis, waist, back and neck bone up to the head joint; limbs
+    go joint to joint (clavicle, upper arm, forearm, hand to its end; thigh, shin, heel to ball, toes);
+    a bar across the hips; the head is a capsule from above the head joint toward the head top.  Returns
+    also the nose (a, b, radius) when ``nose_local`` (the facing direction in the head bone's frame) is given.
+    """
+    scale = model.height_m / 1.75 / model.metres_per_unit          # metres of a 1.75 m body -> units
+    pts = {k: v[0] for k, v in model.points(world[None]).items()}
+    heads = world[:, :3, 3]
+    segs: list[tuple[np.ndarray, np.ndarray, float]] = []
+
+    def rad(role: str) -> float:
+        base = role.rsplit("_", 1)[0] if role.endswith(("_l", "_r")) else role
+        return ROLE_RADIUS_M[base] * scale
+
+    spine = [(heads[i], r) for r in _SPINE[:-1] for i in _role_chain(model, r)]
+    spine.append((pts["head"], "neck"))
+    for (p, role), (q, _) in zip(spine, spine[1:], strict=False):
+        segs.append((p, q, rad(role)))
+    for s in "lr":
+        chain = [r for r in (f"clavicle_{s}", f"shoulder_{s}", f"elbow_{s}", f"wrist_{s}") if r in pts]
+        for r0, r1 in zip(chain, chain[1:], strict=False):
+            segs.append((pts[r0], pts[r1], rad(r0)))
+        segs.append((pts[f"wrist_{s}"], pts[f"hand_{s}"], rad(f"wrist_{s}")))
+        segs.append((pts[f"hip_{s}"], pts[f"knee_{s}"], rad(f"hip_{s}")))
+        segs.append((pts[f"knee_{s}"], pts[f"ankle_{s}"], rad(f"knee_{s}")))
+        foot_r, toe_r = rad(f"ankle_{s}"), rad(f"toe_{s}")
+        up = np.array([0.0, 0.0, 1.0])
+        heel = pts[f"heel_{s}"] + up * foot_r
+        ball = pts[f"toe_{s}"] if f"toe_{s}" in pts else 0.5 * (heel + pts[f"toe_tip_{s}"])
+        segs.append((pts[f"ankle_{s}"], heel, foot_r))
+        segs.append((heel, ball + up * (foot_r - toe_r) * 0.5, foot_r))
+        segs.append((ball, pts[f"toe_tip_{s}"] + up * toe_r, toe_r))
+    segs.append((pts["hip_l"], pts["hip_r"], rad("pelvis") * 0.85))
+    head, top = pts["head"], pts["head_top"]
+    hr = rad("head")
+    ax = top - head
+    hl = float(np.linalg.norm(ax))
+    ax = ax / hl if hl > 0 else np.array([0.0, 0.0, 1.0])
+    centre_lo = head + ax * max(hr * 0.9, 0.45 * hl - 0.25 * hr)
+    centre_hi = head + ax * max(hr * 0.9, hl - hr)
+    segs.append((centre_lo, centre_hi, hr))
+    a = np.array([s[0] for s in segs])
+    b = np.array([s[1] for s in segs])
+    r = np.array([s[2] for s in segs])
+    nose = None
+    if nose_local is not None:
+        hb = model.skeleton.index(model.role_map["head"][0])
+        d = world[hb, :3, :3] @ nose_local
+        d /= max(np.linalg.norm(d), 1e-300)
+        c = 0.5 * (centre_lo + centre_hi)
+        nose = (c + d * hr * 0.75, c + d * hr * 1.25, 0.28 * hr)
+    return a, b, r, nose
+
+
+def nose_direction(model, world: np.ndarray) -> np.ndarray:
+    """The character's facing on one pose (B, 4, 4) in the head bone's frame: the nose of the mannequin."""
+    facing, _ = model.frame(world[None])
+    hb = model.skeleton.index(model.role_map["head"][0])
+    rot = world[hb, :3, :3]
+    return np.linalg.solve(rot, facing[0])
+
+
+def _disc(centre: np.ndarray, radius: float, z: float, rings: int = 6,
+          seg: int = 48) -> tuple[np.ndarray, list]:
+    """A flat disc of quads (many small faces: Workbench shadows on one huge face show artefacts)."""
+    ang = np.linspace(0.0, 2 * np.pi, seg, endpoint=False)
+    rad = np.linspace(0.0, radius, rings + 1)[1:]
+    verts = [np.array([[centre[0], centre[1], z]])]
+    for r in rad:
+        verts.append(np.column_stack([centre[0] + r * np.cos(ang), centre[1] + r * np.sin(ang),
+                                      np.full(seg, z)]))
+    faces: list[tuple[int, ...]] = [(0, 1 + i, 1 + (i + 1) % seg) for i in range(seg)]
+    for k in range(rings - 1):
+        a, b = 1 + k * seg, 1 + (k + 1) * seg
+        faces += [(a + i, b + i, b + (i + 1) % seg, a + (i + 1) % seg) for i in range(seg)]
+    return np.concatenate(verts), faces
+
+
+def mesh_parts(me: bpy.types.Mesh) -> list[tuple[int, np.ndarray, list[tuple[int, ...]]]]:
+    """(material index, (V, 3) vertices, faces) of each material of ``me`` that has faces."""
+    nv, npoly = len(me.vertices), len(me.polygons)
+    co = np.empty(nv * 3)
+    me.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    start, total, mat = (np.empty(npoly, np.int32) for _ in range(3))
+    me.polygons.foreach_get("loop_start", start)
+    me.polygons.foreach_get("loop_total", total)
+    me.polygons.foreach_get("material_index", mat)
+    loops = np.empty(len(me.loops), np.int32)
+    me.loops.foreach_get("vertex_index", loops)
+    parts = []
+    for m in np.unique(mat):
+        sel = np.flatnonzero(mat == m)
+        faces = [loops[start[p]:start[p] + total[p]] for p in sel]
+        used = np.unique(np.concatenate(faces))
+        remap = np.full(nv, -1, np.int64)
+        remap[used] = np.arange(len(used))
+        parts.append((int(m), co[used], [tuple(remap[f].tolist()) for f in faces]))
+    return parts
+
+
+def _shade(color: Sequence[float], k: float) -> tuple[float, float, float, float]:
+    c = tuple(float(x) for x in color)
+    return (c[0] * k, c[1] * k, c[2] * k, c[3] if len(c) > 3 else 1.0)
+
+
+# --------------------------------------------------------------------------------------------------------
+# The figure's own scene
+# --------------------------------------------------------------------------------------------------------
+
+class _Stage:
+    """A scene of our own for a figure; :meth:`cleanup` removes it and every datablock made for it."""
+
+    def __init__(self, resolution: tuple[int, int]) -> None:
+        self.objects: list[bpy.types.Object] = []
+        self.data: list = []
+        self.collections: list[bpy.types.Collection] = []
+        self.scene = bpy.data.scenes.new(SCENE_NAME)
+        self.world = bpy.data.worlds.new(SCENE_NAME)
+        self.world.color = WORLD_COLOR
+        self.scene.world = self.world
+        sc = self.scene
+        sc.render.engine = render.ENGINE
+        sc.render.resolution_x, sc.render.resolution_y = int(resolution[0]), int(resolution[1])
+        sc.render.resolution_percentage = 100
+        sc.render.film_transparent = False
+        sh = sc.display.shading
+        sh.light = "STUDIO"
+        try:
+            sh.studio_light = STUDIO_LIGHT
+        except TypeError:  # a Blender without it keeps its default
+            pass
+        sh.color_type = "OBJECT"
+        sh.show_shadows = True
+        sh.shadow_intensity = 0.25
+        sh.show_cavity = False
+        sh.show_object_outline = True
+        sh.object_outline_color = (0.05, 0.05, 0.05)
+        sc.display.light_direction = (0.35, 0.45, 0.82)
+        sc.view_settings.view_transform = "Standard"
+        sc.view_settings.look = "None"
+        self.overlay_existed = render.OVERLAY_COLLECTION in bpy.data.collections
+        self.camera: bpy.types.Object | None = None
+
+    # ---- objects
+    def collection(self, name: str) -> bpy.types.Collection:
+        coll = bpy.data.collections.new(name)
+        self.scene.collection.children.link(coll)
+        self.collections.append(coll)
+        return coll
+
+    def mesh(self, name: str, verts: np.ndarray, faces: list, color: Sequence[float],
+             coll: bpy.types.Collection | None = None, smooth: bool = True) -> bpy.types.Object:
+        me = bpy.data.meshes.new(name)
+        self.data.append(me)
+        me.from_pydata(np.asarray(verts, float).tolist(), [], faces)
+        if smooth:
+            if hasattr(me, "shade_smooth"):
+                me.shade_smooth()
+            else:
+                me.polygons.foreach_set("use_smooth", [True] * len(me.polygons))
+        me.update()
+        return self.adopt(bpy.data.objects.new(name, me), color, coll)
+
+    def adopt(self, obj: bpy.types.Object, color: Sequence[float] | None,
+              coll: bpy.types.Collection | None = None) -> bpy.types.Object:
+        """Put ``obj`` (made for the figure) in ``coll`` of the figure's scene; it is removed at clean-up."""
+        if obj not in self.objects:
+            self.objects.append(obj)
+        if obj.data is not None and obj.data not in self.data:
+            self.data.append(obj.data)
+        if color is not None:
+            obj.color = tuple(color)
+        target = coll or self.scene.collection
+        for c in list(obj.users_collection):
+            if c != target:
+                c.objects.unlink(obj)
+        if target not in obj.users_collection:
+            target.objects.link(obj)
+        return obj
+
+    def overlay(self, obj: bpy.types.Object, coll: bpy.types.Collection) -> bpy.types.Object:
+        """Take an object made by :mod:`.render` (polygon, marker) out of the shared overlay collection."""
+        for slot in getattr(obj.data, "materials", []):
+            if slot is not None and slot not in self.data:
+                self.data.append(slot)
+        shared = bpy.data.collections.get(render.OVERLAY_COLLECTION)
+        if shared is not None and shared.name in self.scene.collection.children:
+            self.scene.collection.children.unlink(shared)  # so the user's own overlays are never drawn here
+        return self.adopt(obj, None, coll)
+
+    def text(self, name: str, body: str, size: float, coll: bpy.types.Collection) -> bpy.types.Object:
+        cu = bpy.data.curves.new(name, "FONT")
+        self.data.append(cu)
+        cu.body = body
+        cu.size = size
+        cu.align_x = "CENTER"
+        cu.align_y = "TOP"
+        return self.adopt(bpy.data.objects.new(name, cu), TEXT_COLOR, coll)
+
+    def snapshot(self, src: bpy.types.Object, name: str, color: Sequence[float],
+                 coll: bpy.types.Collection) -> list[bpy.types.Object]:
+        """Copies of ``src``'s evaluated mesh (as posed now) in world coordinates, one object per material
+        slot: the first slot in ``color``, the others (a face, clothes) in a dark shade of it."""
+        dg = bpy.context.evaluated_depsgraph_get()
+        ev = src.evaluated_get(dg)
+        me = bpy.data.meshes.new_from_object(ev, preserve_all_data_layers=False, depsgraph=dg)
+        try:
+            me.transform(ev.matrix_world)
+            parts = mesh_parts(me)
+        finally:
+            bpy.data.meshes.remove(me)
+        out = []
+        for slot, verts, faces in parts:
+            c = color if slot == 0 else _shade(color, SECOND_MATERIAL_SHADE)
+            out.append(self.mesh(f"{name} {slot}", verts, faces, c, coll))
+        return out
+
+    # ---- camera
+    def set_camera(self, forward: np.ndarray, points: np.ndarray, mpu: float, caption_frac: float,
+                   margin: float = 0.06) -> float:
+        """An orthographic camera looking along ``forward`` that frames ``points`` (world units).
+
+        ``caption_frac`` of the image height is kept free at the top for the caption.  Returns the
+        ortho scale (world units of the image height).
+        """
+        f = forward / np.linalg.norm(forward)
+        right = np.cross(f, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, f)
+        pts = np.asarray(points, float)
+        px, py, pz = pts @ right, pts @ up, pts @ f
+        w_res, h_res = self.scene.render.resolution_x, self.scene.render.resolution_y
+        aspect = w_res / h_res
+        width, height = np.ptp(px), np.ptp(py)
+        usable = 1.0 - caption_frac - 2 * margin
+        scale = max(height / usable, width / aspect / (1.0 - 2 * margin))
+        cx = 0.5 * (px.min() + px.max())
+        # Bottom of the geometry at the bottom margin; the caption fills the top.
+        cy = py.min() - margin * scale + 0.5 * scale
+        depth = np.ptp(pz)
+        dist = depth + 10.0 / mpu
+        centre = cx * right + cy * up + (pz.min() - dist) * f
+        cam_data = bpy.data.cameras.new(SCENE_NAME)
+        self.data.append(cam_data)
+        cam_data.type = "ORTHO"
+        cam_data.sensor_fit = "VERTICAL"
+        cam_data.ortho_scale = float(scale)
+        cam_data.clip_start = 0.01 / mpu
+        cam_data.clip_end = float(dist + depth + 50.0 / mpu)
+        cam = bpy.data.objects.new(SCENE_NAME + " Camera", cam_data)
+        self.adopt(cam, None)
+        from mathutils import Matrix
+
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -f, centre
+        cam.matrix_world = Matrix(m.tolist())
+        self.scene.camera = cam
+        self.camera = cam
+        self.cam_dist = float(dist)
+        self.scale = float(scale)
+        return float(scale)
+
+    def caption(self, name: str, body: str, coll: bpy.types.Collection, frac: float) -> bpy.types.Object:
+        """A caption centred at the top of the image (parented to the camera, in front of everything)."""
+        size = frac * self.scale
+        obj = self.text(name, body, size * 0.72, coll)
+        obj.parent = self.camera
+        obj.location = (0.0, 0.5 * self.scale - 0.25 * size, -0.5 * self.cam_dist)
+        return obj
+
+    def legend(self, name: str, body: str, coll: bpy.types.Collection, frac: float) -> bpy.types.Object:
+        """Lines of text from the top left corner of the image (parented to the camera)."""
+        size = frac * self.scale
+        obj = self.text(name, body, size, coll)
+        obj.data.align_x = "LEFT"
+        obj.parent = self.camera
+        aspect = self.scene.render.resolution_x / self.scene.render.resolution_y
+        obj.location = (-0.5 * self.scale * aspect + 0.6 * size, 0.5 * self.scale - 0.6 * size,
+                        -0.5 * self.cam_dist)
+        return obj
+
+    # ---- clean-up
+    def cleanup(self) -> None:
+        for obj in reversed(self.objects):
+            try:
+                bpy.data.objects.remove(obj, do_unlink=True)
+            except ReferenceError:
+                pass
+        for coll in self.collections:
+            try:
+                bpy.data.collections.remove(coll)
+            except ReferenceError:
+                pass
+        for d in self.data:
+            try:
+                if isinstance(d, bpy.types.Mesh):
+                    bpy.data.meshes.remove(d)
+                elif isinstance(d, bpy.types.Curve):
+                    bpy.data.curves.remove(d)
+                elif isinstance(d, bpy.types.Camera):
+                    bpy.data.cameras.remove(d)
+                elif isinstance(d, bpy.types.Material):
+                    bpy.data.materials.remove(d)
+            except ReferenceError:
+                pass
+        try:
+            bpy.data.scenes.remove(self.scene)
+        except ReferenceError:
+            pass
+        try:
+            bpy.data.worlds.remove(self.world)
+        except ReferenceError:
+            pass
+        shared = bpy.data.collections.get(render.OVERLAY_COLLECTION)
+        if shared is not None and not self.overlay_existed and not shared.objects and not shared.children:
+            bpy.data.collections.remove(shared)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Threats for the figures
+# --------------------------------------------------------------------------------------------------------
+
+@dataclass
+class FigureThreat:
+    """The threat a figure starts from, on the frame it strikes (world units; Section III-A)."""
+
+    threat: Threat
+    pivot: np.ndarray            # the body point it is aimed at (rotations of the position row go about it)
+    facing: np.ndarray
+    left: np.ndarray
+    frame: float
+    source: str                  # the threat Empty's name, or a description of the default threat
+    notes: list[str] = field(default_factory=list)
+
+
+def default_frame(analysis: Analysis, stance_s: float = STANCE_S) -> tuple[float, str | None]:
+    """A frame with both feet planted (Section III-B), from ``analysis.support.planted``.
+
+    The middle of the first double-support phase that lasts at least ``stance_s`` (a stance, not the
+    brief double support of a walk), else of the longest one; a look-ahead is kept after it.  Falls back
+    to the clip's middle frame (with a note) when the feet are never planted together.
+    """
+    frames = analysis.data.frames
+    la = lookahead_frames(analysis.fps)
+    both = analysis.support.planted["l"] & analysis.support.planted["r"]
+    both[max(1, len(both) - la):] = False
+    if not both.any():
+        mid = float(frames[len(frames) // 2])
+        return mid, f"no frame of the clip has both feet planted: using frame {mid:g}"
+    m = np.concatenate([[False], both, [False]]).astype(int)
+    d = np.flatnonzero(np.diff(m))
+    starts, ends = d[::2], d[1::2]
+    long_enough = np.flatnonzero(ends - starts >= stance_s * analysis.fps)
+    k = int(long_enough[0]) if len(long_enough) else int(np.argmax(ends - starts))
+    return float(frames[(starts[k] + ends[k] - 1) // 2]), None
+
+
+def _frame_index(analysis: Analysis, frame: float) -> int:
+    frames = analysis.data.frames
+    if not frames[0] - 0.5 <= frame <= frames[-1] + 0.5:
+        raise FigureError(f"frame {frame:g} is outside the action {analysis.data.action.name!r} "
+                          f"(frames {frames[0]:g}-{frames[-1]:g})")
+    return int(np.argmin(np.abs(frames - frame)))
+
+
+def figure_threat(analysis: Analysis, scene: bpy.types.Scene, frame: float | None = None,
+                  threat_obj: bpy.types.Object | None = None) -> FigureThreat:
+    """The threat the figures vary: the threat Empty's (its impact frame unless ``frame`` is given), else a
+    volleyball at 25 m/s aimed at the head from straight in front (:func:`..core.threat.aim_direction`
+    relative to the character's frame, Section III-B) on ``frame`` (default: :func:`default_frame`)."""
+    from ..properties.threat import HOOKS
+
+    model = analysis.model
+    mpu = model.metres_per_unit
+    notes: list[str] = []
+    if threat_obj is not None:
+        from .pose import checked_threat
+
+        threat, warnings = checked_threat(threat_obj, scene)
+        notes += warnings
+        threat.metres_per_unit = mpu
+        region = threat.target_region
+        source = threat_obj.name
+        if frame is not None and int(round(frame)) != threat.impact_frame:
+            threat = _moved_to_frame(analysis, scene, threat, frame)
+            source += f" (moved to frame {frame:g})"
+        fi = _frame_index(analysis, threat.impact_frame)
+    else:
+        if frame is None:
+            frame, note = default_frame(analysis)
+            if note:
+                notes.append(note)
+        fi = _frame_index(analysis, frame)
+        region = "head"
+        threat = None
+        source = "a volleyball at 25 m/s aimed at the head from in front"
+    facing, left = model.frame(analysis.world[fi:fi + 1])
+    facing, left = facing[0], left[0]
+    frame_value = float(analysis.data.frames[fi])
+    pivot, _ = HOOKS.target_point(analysis.obj, scene, int(round(frame_value)), region)
+    pivot = np.asarray(pivot, float)
+    if threat is None:
+        d = core_threat.aim_direction(0.0, 0.0, facing, left)
+        p = core_threat.PRESETS["volleyball"]
+        threat = Threat(collision_point=pivot + d * core_threat.DEFAULT_AIM_DISTANCE / mpu, direction=-d,
+                        speed=core_threat.DEFAULT_SPEED, radius=p.radius, mass=p.mass, size=p.size,
+                        impact_frame=int(round(frame_value)), metres_per_unit=mpu)
+    return FigureThreat(threat=threat, pivot=pivot, facing=facing, left=left, frame=frame_value,
+                        source=source, notes=notes)
+
+
+def _character_basis(analysis: Analysis, fi: int) -> np.ndarray:
+    """(3, 3) columns: the character's facing, left and up on frame index ``fi`` (Section III-B)."""
+    facing, left = analysis.model.frame(analysis.world[fi:fi + 1])
+    return np.column_stack([facing[0], left[0], [0.0, 0.0, 1.0]])
+
+
+def _moved_to_frame(analysis: Analysis, scene: bpy.types.Scene, t: Threat, frame: float) -> Threat:
+    """``t`` struck on ``frame`` instead: the same place and direction relative to the character's target
+    point and frame (facing, left, up) as on its own impact frame."""
+    from ..properties.threat import HOOKS
+
+    old, new = _frame_index(analysis, t.impact_frame), _frame_index(analysis, frame)
+    frames = analysis.data.frames
+    p_old, _ = HOOKS.target_point(analysis.obj, scene, int(round(frames[old])), t.target_region)
+    p_new, _ = HOOKS.target_point(analysis.obj, scene, int(round(frames[new])), t.target_region)
+    m = _character_basis(analysis, new) @ _character_basis(analysis, old).T
+    return replace(t, collision_point=np.asarray(p_new) + m @ (t.collision_point - np.asarray(p_old)),
+                   direction=m @ t.direction, impact_frame=int(round(frames[new])))
+
+
+def _rotz(angle_deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def at_azimuth(ft: FigureThreat, azimuth_deg: float) -> Threat:
+    """The figure's threat moved about the vertical through its target to ``azimuth_deg`` (Section III-A).
+
+    Its elevation, distance and any miss of the target are kept; only where it comes from turns.
+    """
+    t = ft.threat
+    az0, _ = core_threat.aim_angles(-np.asarray(t.direction), ft.facing, ft.left)
+    rot = _rotz(azimuth_deg - az0)
+    return replace(t, collision_point=ft.pivot + rot @ (t.collision_point - ft.pivot),
+                   direction=rot @ t.direction)
+
+
+def with_size(t: Threat, size: float) -> Threat:
+    """``t`` with size ``size`` and the radius and mass that size stands for (:mod:`..core.threat`)."""
+    return replace(t, size=float(size), radius=core_threat.radius_from_size(size),
+                   mass=core_threat.mass_from_size(size))
+
+
+def threat_geometry(t: Threat, lead_s: float = LEAD_S, trail_s: float = TRAIL_S
+                    ) -> tuple[np.ndarray, float, np.ndarray]:
+    """(centre, radius, trail end) in world units: where ``t`` is ``lead_s`` before the impact (ballistic,
+    :meth:`..core.threat.Threat.state_before`) and where it was ``trail_s`` earlier still."""
+    st = t.state_before(np.array([lead_s, lead_s + trail_s])).position_units()
+    return st[0], t.radius / t.metres_per_unit, st[1]
+
+
+# --------------------------------------------------------------------------------------------------------
+# Cells and rendering
+# --------------------------------------------------------------------------------------------------------
+
+@dataclass
+class Cell:
+    """One picture of a figure: a pose (F = 1) in a colour, with an optional threat, COM and polygon."""
+
+    caption: str
+    pose: PoseChannels
+    color: tuple[float, float, float, float]
+    threat: Threat | None = None
+    com: np.ndarray | None = None           # (3,) world: drawn projected on the floor
+    com_des: np.ndarray | None = None
+    polygon: np.ndarray | None = None       # (N, 2) world XY
+    info: dict = field(default_factory=dict)
+
+
+def _cell_geometry(stage: _Stage, model, obj: bpy.types.Object, meshes: list, cell: Cell, i: int,
+                   coll: bpy.types.Collection, nose_local: np.ndarray, ground: float) -> list[np.ndarray]:
+    """Build cell ``i``'s objects; returns the world points the camera must frame."""
+    mpu = model.metres_per_unit
+    frame_pts = []
+    with posed(obj, cell.pose):
+        world = pose_world_matrices(obj, model.skeleton.names)
+        if meshes:
+            for m in meshes:
+                for part in stage.snapshot(m, f"Fig {i} {m.name}", cell.color, coll):
+                    co = np.empty(len(part.data.vertices) * 3)
+                    part.data.vertices.foreach_get("co", co)
+                    frame_pts.append(co.reshape(-1, 3)[::7])
+        else:
+            a, b, r, nose = body_segments(model, world, nose_local)
+            verts, faces = capsules(a, b, r)
+            stage.mesh(f"Fig {i} Body", verts, faces, cell.color, coll)
+            frame_pts.append(verts[::5])
+            if nose is not None:
+                nv, nf = capsules(*(np.atleast_2d(x) for x in nose[:2]), np.array([nose[2]]))
+                stage.mesh(f"Fig {i} Nose", nv, nf, NOSE_GREY, coll)
+    if cell.threat is not None:
+        centre, radius, tail = threat_geometry(cell.threat)
+        sv, sf = capsules(centre[None], centre[None], np.array([radius]))
+        stage.mesh(f"Fig {i} Threat", sv, sf, THREAT_RED, coll)
+        lv, lf = capsules(centre[None], tail[None], np.array([0.006 / mpu]))
+        stage.mesh(f"Fig {i} Path", lv, lf, PATH_GREY, coll)
+        frame_pts.append(sv)
+    z = ground + 0.003 / mpu
+    if cell.polygon is not None and len(cell.polygon) >= 3:
+        stage.overlay(render.make_polygon_object(f"Fig {i} Support", cell.polygon, z, POLYGON_GREEN,
+                                                 scene=stage.scene), coll)
+    if cell.com is not None:
+        p = np.array([cell.com[0], cell.com[1], z + 0.002 / mpu])
+        stage.overlay(render.make_marker_object(f"Fig {i} COM", p, 0.06 / mpu, COM_BLACK, "CROSS",
+                                                scene=stage.scene), coll)
+    if cell.com_des is not None:
+        p = np.array([cell.com_des[0], cell.com_des[1], z + 0.002 / mpu])
+        stage.overlay(render.make_marker_object(f"Fig {i} COM_des", p, 0.025 / mpu, COM_DES_MAGENTA,
+                                                "SPHERE", scene=stage.scene), coll)
+    return frame_pts
+
+
+def render_cells(obj: bpy.types.Object, scene: bpy.types.Scene, analysis: Analysis, cells: Sequence[Cell],
+                 resolution: tuple[int, int], view: tuple[float, float], facing: np.ndarray,
+                 left: np.ndarray, caption_frac: float = 0.085,
+                 legend: str | None = None) -> list[np.ndarray]:
+    """Render each cell with Workbench from one shared camera; (H, W, 3) uint8 images, in order.
+
+    ``view``: camera azimuth from ``facing`` (+ = the character's left) and elevation, degrees.  The camera
+    frames every cell's character and threat at the same scale, so the cells compare directly.  With
+    ``legend`` (lines of text) one more image, of that text alone, is returned last.
+    """
+    model = analysis.model
+    mpu = model.metres_per_unit
+    ground = float(analysis.support.ground)
+    meshes = bound_meshes(obj, scene)
+    stage = _Stage(resolution)
+    try:
+        floor_coll = stage.collection("Fig Floor")
+        colls = [stage.collection(f"Fig Cell {i}") for i in range(len(cells) + (legend is not None))]
+        nose_local = nose_direction(model, world_matrices(model.skeleton, cells[0].pose)[0])
+        pts = []
+        for i, cell in enumerate(cells):
+            pts += _cell_geometry(stage, model, obj, meshes, cell, i, colls[i], nose_local, ground)
+        pts = np.concatenate(pts)
+        w0 = world_matrices(model.skeleton, cells[0].pose)
+        feet = np.concatenate([v for v in model.foot_points(w0).values()], axis=1)[0]
+        centre = np.array([*feet[:, :2].mean(axis=0), ground])
+        radius = float(np.max(np.linalg.norm(feet[:, :2] - centre[:2], axis=1))) + FLOOR_MARGIN_M / mpu
+        fv, fq = _disc(centre, radius, ground)
+        stage.mesh("Fig Floor", fv, fq, FLOOR_GREY, floor_coll, smooth=False)
+        pts = np.concatenate([pts, fv])
+        az, el = view
+        from_dir = core_threat.aim_direction(az, el, facing, left)
+        stage.set_camera(-from_dir, pts, mpu, caption_frac)
+        for i, cell in enumerate(cells):
+            stage.caption(f"Fig {i} Caption", cell.caption, colls[i], caption_frac)
+        if legend is not None:
+            stage.legend("Fig Legend", legend, colls[-1], caption_frac * 0.62)
+
+        def show(f: int) -> None:
+            for k, c in enumerate(colls):
+                c.hide_render = k != f
+            floor_coll.hide_render = f >= len(cells)
+
+        with tempfile.TemporaryDirectory(prefix="anticipation_fig_") as tmp:
+            paths = render.render_frames(stage.scene, range(len(colls)), tmp, "cell", resolution,
+                                         before_frame=show)
+            return [render.read_png(p)[..., :3] for p in paths]
+    finally:
+        stage.cleanup()
+
+
+def compose_grid(tiles: dict[tuple[int, int], np.ndarray], gap: int = 6, split_after: int | None = 0,
+                 split_gap: int = 18, background: Sequence[int] = (255, 255, 255)) -> np.ndarray:
+    """Paste equally sized tiles at (row, col) into one image (empty places stay ``background``).
+
+    A wider gap with a thin grey rule follows column ``split_after`` (the origination column of Fig. 4).
+    """
+    if not tiles:
+        raise ValueError("compose_grid needs at least one tile")
+    h, w = next(iter(tiles.values())).shape[:2]
+    rows = 1 + max(r for r, _ in tiles)
+    cols = 1 + max(c for _, c in tiles)
+
+    def x0(c: int) -> int:
+        extra = (split_gap - gap) if split_after is not None and c > split_after else 0
+        return c * (w + gap) + extra
+
+    width = x0(cols - 1) + w
+    height = rows * h + (rows - 1) * gap
+    img = np.empty((height, width, 3), np.uint8)
+    img[...] = np.asarray(background, np.uint8)
+    for (r, c), t in tiles.items():
+        if t.shape[:2] != (h, w):
+            raise ValueError(f"tile {(r, c)} is {t.shape[:2]}, expected {(h, w)}")
+        img[r * (h + gap): r * (h + gap) + h, x0(c): x0(c) + w] = t[..., :3]
+    if split_after is not None and split_after + 1 < cols:
+        xr = x0(split_after) + w + (x0(split_after + 1) - x0(split_after) - w) // 2
+        img[:, xr - 1: xr + 1] = 170
+    return img
+
+
+def write_png(path: str | Path, rgb: np.ndarray) -> Path:
+    """Write an (H, W, 3) uint8 image as a PNG with per-row Sub/Up filtering (pure Python, zlib level 9).
+
+    Filtered rows compress better than :func:`.render.write_png`'s unfiltered ones (the sample scene's
+    Fig. 4: 431 KB instead of 500 KB), which keeps the README's picture small.
+    """
+    import struct
+    import zlib
+
+    img = np.ascontiguousarray(rgb[..., :3], dtype=np.uint8)
+    h, w, _ = img.shape
+    rows = img.reshape(h, w * 3).astype(np.int16)
+    sub = rows.copy()
+    sub[:, 3:] -= rows[:, :-3]
+    up = rows.copy()
+    up[1:] -= rows[:-1]
+    sub, up = (sub % 256).astype(np.uint8), (up % 256).astype(np.uint8)
+    cost = [np.abs(f.astype(np.int8).astype(np.int32)).sum(axis=1) for f in (sub, up)]
+    use_up = cost[1] < cost[0]
+    data = np.where(use_up[:, None], up, sub)
+    kind = np.where(use_up, 2, 1).astype(np.uint8)[:, None]
+    raw = np.concatenate([kind, data], axis=1).tobytes()
+
+    def chunk(tag: bytes, payload: bytes) -> bytes:
+        return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", zlib.crc32(tag + payload))
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(png)
+    return path
+
+
+# --------------------------------------------------------------------------------------------------------
+# Fig. 4
+# --------------------------------------------------------------------------------------------------------
+
+@dataclass
+class Figure4:
+    """What :func:`render_figure4` made."""
+
+    path: Path
+    size: tuple[int, int]                  # (width, height) of the PNG
+    cell: tuple[int, int]
+    frame: float
+    source: str
+    rows: dict[str, list[dict]]            # row name -> per cell: parameter, controls after balance, ...
+    solve_s: float
+    render_s: float
+    notes: list[str]
+
+
+def _solve(analysis: Analysis, t: Threat) -> AnticipationPoses:
+    return anticipate(analysis.model, analysis.data.pose, analysis.world, analysis.fps, t,
+                      analysis.support.planted, analysis.support.ground)
+
+
+def _az_caption(az: float) -> str:
+    if abs(az) < 1e-6:
+        return "from the front"
+    return f"from the {'left' if az > 0 else 'right'} {abs(az):.0f}\u00b0"
+
+
+def render_figure4(obj: bpy.types.Object, scene: bpy.types.Scene, out_path: str | Path,
+                   cell: tuple[int, int] = (240, 300), frame: float | None = None,
+                   threat_obj: bpy.types.Object | None = None, analysis: Analysis | None = None,
+                   azimuths: Sequence[float] = AZIMUTHS_DEG, speeds: Sequence[float] = SPEEDS_M_S,
+                   sizes: Sequence[float] = SIZES) -> Figure4:
+    """Render the paper's Fig. 4 (Section III-C) for ``obj``'s motion to ``out_path`` (PNG).
+
+    Left: the origination pose (Section III-B, both feet planted).  Right, one row per threat parameter:
+    position from the character's right to its left (``azimuths``), speed from slow to fast (``speeds``),
+    size from small to large (``sizes``), the others held at the figure's threat (:func:`figure_threat`).
+    Each cell is the balanced sustained pose (Section IV) with its threat drawn :data:`LEAD_S` before the
+    impact.  ``cell`` is one picture's (width, height) in pixels.  Nothing of the user's is changed.
+    """
+    t0 = time.perf_counter()
+    analysis = analysis or analyse(obj, scene)
+    ft = figure_threat(analysis, scene, frame, threat_obj)
+    base = ft.threat
+    rows: dict[str, list[tuple[str, Threat, float]]] = {
+        "position": [(_az_caption(a), at_azimuth(ft, a), a) for a in azimuths],
+        "speed": [(f"{s:g} m/s", replace(base, speed=float(s)), s) for s in speeds],
+        "size": [(f"size {z:g} (r {core_threat.radius_from_size(z) * 100:.0f} cm)", with_size(base, z), z)
+                 for z in sizes],
+    }
+    cells: list[Cell] = []
+    info: dict[str, list[dict]] = {}
+    origination = None
+    for name, entries in rows.items():
+        info[name] = []
+        for caption, t, value in entries:
+            poses = _solve(analysis, t)
+            if origination is None:
+                origination = poses.origination
+            s = poses.sustained
+            cells.append(Cell(caption, s.pose, ORANGE, threat=t))
+            info[name].append({"value": float(value), "controls_after": s.controls_after,
+                               "iterations": s.balance.iterations, "margin_after_m": s.margin_after_m,
+                               "blocking": s.blocking})
+    assert origination is not None
+    all_cells = [Cell(f"origination, frame {ft.frame:g}", origination, BLUE)] + cells
+    t1 = time.perf_counter()
+    legend = FIG4_LEGEND.format(lead_ms=LEAD_S * 1000)
+    tiles = render_cells(obj, scene, analysis, all_cells, cell, FIG4_VIEW, ft.facing, ft.left, legend=legend)
+    t2 = time.perf_counter()
+    grid: dict[tuple[int, int], np.ndarray] = {(1, 0): tiles[0], (0, 0): tiles[-1]}
+    k = 1
+    for r, entries in enumerate(rows.values()):
+        for c in range(len(entries)):
+            grid[(r, 1 + c)] = tiles[k]
+            k += 1
+    img = compose_grid(grid)
+    path = write_png(out_path, img)
+    return Figure4(path=path, size=(img.shape[1], img.shape[0]), cell=tuple(cell), frame=ft.frame,
+                   source=ft.source, rows=info, solve_s=t1 - t0, render_s=t2 - t1,
+                   notes=analysis.warnings + ft.notes)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Figs. 2 and 5
+# --------------------------------------------------------------------------------------------------------
+
+def balance_cells(analysis: Analysis, poses: AnticipationPoses, threat: Threat) -> list[Cell]:
+    """Origination (blue), rules' pose (yellow) and sustained pose (orange) with COM and support polygon."""
+    model = analysis.model
+    s = poses.sustained
+    w0 = world_matrices(model.skeleton, poses.origination)
+    com0 = model.com(w0)[0]
+    mm = model.metres_per_unit * 100
+    return [
+        Cell("origination", poses.origination, BLUE, com=com0, polygon=s.polygon),
+        Cell(f"rules, margin {s.margin_before_m * 100:+.1f} cm", s.rules_pose, YELLOW, threat=threat,
+             com=s.com_before, polygon=s.polygon, info={"margin_cm": s.margin_before_m * 100}),
+        Cell(f"balanced, margin {s.margin_after_m * 100:+.1f} cm", s.pose, ORANGE, threat=threat,
+             com=s.com_after, com_des=s.com_des, polygon=s.polygon,
+             info={"margin_cm": s.margin_after_m * 100, "com_shift_cm":
+                   float(np.linalg.norm((s.com_after - s.com_before)[:2]) * mm)}),
+    ]
+
+
+def render_balance_figure(obj: bpy.types.Object, scene: bpy.types.Scene, out_path: str | Path,
+                          cell: tuple[int, int] = (320, 400), frame: float | None = None,
+                          threat_obj: bpy.types.Object | None = None, threat: Threat | None = None,
+                          analysis: Analysis | None = None,
+                          view: tuple[float, float] = FIG2_VIEW) -> Path:
+    """A Fig. 2 / Fig. 5-like strip (Section IV): origination (blue), rules before balance (yellow) and the
+    balanced sustained pose (orange), each with the support polygon (green), the ground-projected COM
+    (black cross) and, on the last, COM_des (magenta).  ``threat`` (world units) overrides the figure's
+    threat (:func:`figure_threat`).  Returns the PNG's path."""
+    analysis = analysis or analyse(obj, scene)
+    ft = figure_threat(analysis, scene, frame, threat_obj)
+    t = threat if threat is not None else ft.threat
+    poses = _solve(analysis, t)
+    cells = balance_cells(analysis, poses, t)
+    tiles = render_cells(obj, scene, analysis, cells, cell, view, ft.facing, ft.left)
+    img = compose_grid({(0, c): tile for c, tile in enumerate(tiles)}, split_after=None)
+    return write_png(out_path, img)
+
+
+__all__ = [
+    "Cell", "Figure4", "FigureError", "FigureThreat", "at_azimuth", "balance_cells", "body_segments",
+    "bound_meshes", "capsules", "compose_grid", "default_frame", "figure_threat", "mesh_parts",
+    "pose_world_matrices",
+    "posed", "render_balance_figure", "render_cells", "render_figure4", "threat_geometry", "with_size",
+    "write_png",
+]

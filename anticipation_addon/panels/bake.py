@@ -1,0 +1,61 @@
+"""The Bake panel (3D View sidebar, tab "Anticipation"): Bake Anticipation, Clear Bake, the last bake."""
+
+from __future__ import annotations
+
+import bpy
+
+from ..adapters.bake import is_bake_result, last_report
+from ..operators.bake import armature_of
+from ..properties.threat import is_threat
+
+
+class ANTICIPATION_PT_bake(bpy.types.Panel):
+    """Bake (Sections V-A and V-B): the anticipation as a new action, markers and the threat's path."""
+
+    bl_idname = "ANTICIPATION_PT_bake"
+    bl_label = "Bake"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Anticipation"
+
+    @classmethod
+    def poll(cls, context) -> bool:
+        obj = context.active_object
+        return obj is not None and (obj.type == "ARMATURE" or is_threat(obj))
+
+    def draw(self, context):
+        layout = self.layout
+        row = layout.row(align=True)
+        row.operator("anticipation.bake", icon="RENDER_ANIMATION")
+        row.operator("anticipation.clear_bake", text="Clear", icon="X")
+        arm = armature_of(context)
+        ad = arm.animation_data if arm is not None else None
+        action = ad.action if ad is not None else None
+        if not is_bake_result(action):
+            layout.label(text="Not baked", icon="INFO")
+            return
+        try:
+            rep = last_report(action)
+        except Exception as exc:  # the panel must draw whatever state the file is in
+            layout.label(text=f"Cannot read the bake report: {exc}", icon="ERROR")
+            return
+        if not rep:
+            layout.label(text=f"{action.name}: no report", icon="INFO")
+            return
+        box = layout.box()
+        col = box.column(align=True)
+        col.label(text=f"{rep.get('name', '?')} in {action.name}", icon="ACTION")
+        for phase, frame in rep.get("frames", {}).items():
+            if frame is not None:
+                col.label(text=f"{phase.capitalize()}: frame {frame}")
+        bal = rep.get("balance", {})
+        col.label(text=f"Balance: {bal.get('iterations', 0)} iterations"
+                       + ("" if bal.get("converged", True) else ", NOT converged"))
+        t = rep.get("timings_s", {})
+        if t:
+            col.label(text=f"Baked in {t.get('total', 0):.2f} s (synthesis {t.get('synthesis', 0):.2f} s)")
+        for w in rep.get("warnings", [])[:3]:
+            layout.label(text=w, icon="INFO")
+
+
+CLASSES: tuple[type, ...] = (ANTICIPATION_PT_bake,)
