@@ -280,9 +280,6 @@ def test_threat_inside_the_body_never_gives_nan(threat, where):
     assert_unchanged(before, snapshot(obj))
 
 
-@pytest.mark.xfail(strict=True, reason="missing check (core.threat.validate / adapters.pose.threat_poses): a "
-                   "threat whose centre at impact is inside the character (on the pelvis or chest joint) is "
-                   "accepted and posed instead of refused with a message")
 @pytest.mark.parametrize("where", ["pelvis", "chest"])
 def test_threat_inside_the_body_is_refused(threat, where):
     arm, obj = threat

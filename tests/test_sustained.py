@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 from test_rules import (
-    BLOCK_DEFECT,
     CLIP_NAMES,
     SWEEP_SIZES,
     SWEEP_SPEEDS,
@@ -54,7 +53,6 @@ def all_cases(name: str) -> list:
 # Protection survives the balance search
 
 
-@pytest.mark.xfail(strict=True, reason=BLOCK_DEFECT)
 def test_balanced_pose_blocks_on_the_approach_line():
     """Each blocking hand (the nearer one from the side) within radius + 5 cm of the approach line, between
     the threat and the head, for azimuths -75..75 deg and elevations -20..30 deg in front (every clip)."""
@@ -109,7 +107,6 @@ def test_balance_keeps_the_order_of_size_and_speed(name):
     assert not failures, "\n".join(failures)
 
 
-@pytest.mark.xfail(strict=True, reason=BLOCK_DEFECT)
 def test_balanced_hands_are_closer_for_the_largest_threat():
     failures = []
     for sweep in (sw for name in CLIP_NAMES for sw in size_sweep(name)):
@@ -120,7 +117,7 @@ def test_balanced_hands_are_closer_for_the_largest_threat():
         for s in sorted(arms):
             if not large[s] < small[s]:
                 failures.append(f"{sweep[0].label}: wrist_{s} {small[s] * 100:.1f} cm (size 0) vs "
-                                f"{large[s] * 100:.1f} cm (size 1) from the collision point")
+                                f"{large[s] * 100:.1f} cm (size 1) in front of the head")
     assert not failures, "\n".join(failures)
 
 
@@ -147,7 +144,6 @@ def hull_margin(hull: ConvexHull, xy: np.ndarray) -> float:
     return float(-np.max(hull.equations[:, :2] @ xy + hull.equations[:, 2]))
 
 
-@pytest.mark.xfail(strict=False, reason=FEET_DEFECT)
 def test_planted_feet_stay_within_a_millimetre():
     """FK of the balanced channels: every contact point of both feet (planted in the origination) within
     1 mm of where the origination has it (every clip)."""
@@ -187,7 +183,6 @@ def test_balanced_com_is_over_the_support_polygon(name):
     assert not failures, report(failures, len(cases), "the COM is not inside the support polygon")
 
 
-@pytest.mark.xfail(strict=True, reason=MARGIN_DEFECT)
 def test_reported_support_margin_after_balance_is_positive():
     """The margin the pipeline reports itself (JSON ``support_margin_after_m``) is positive (every clip)."""
     failures = []
@@ -221,7 +216,6 @@ def test_balance_moves_the_com_toward_com_des_and_reports_it(name):
     assert not failures, "\n".join(failures[:40])
 
 
-@pytest.mark.xfail(strict=True, reason=CONVERGENCE_DEFECT)
 def test_balance_search_converges():
     cases = [c for name in CLIP_NAMES for c in all_cases(name)]
     failures = [f"{c.label}: {c.res.sustained.balance.iterations} iterations, "

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..core.anticipation import AnticipationPoses, anticipate
+from ..core.anticipation import AnticipationPoses, anticipate, inside_body
 from ..core.skeleton import PoseChannels
 from ..core.threat import Threat
 from ..properties.threat import ThreatError, check_object, target_armature
@@ -72,6 +72,12 @@ def threat_poses(threat_obj: bpy.types.Object, scene: bpy.types.Scene,
     if not frames[0] - 0.5 <= threat.impact_frame <= frames[-1] + 0.5:
         raise PoseError(f"impact frame {threat.impact_frame} is outside the action "
                         f"{analysis.data.action.name!r} (frames {frames[0]:g}-{frames[-1]:g})")
+    fi = int(np.argmin(np.abs(frames - threat.impact_frame)))
+    part = inside_body(analysis.model, analysis.world[fi], threat.collision_point)
+    if part is not None:
+        raise PoseError(f"threat {threat_obj.name!r}: its collision point is inside the character's {part} "
+                        f"on frame {frames[fi]:g}; move it out along its approach (Aim Threat puts it in "
+                        f"front of the target)")
     poses = anticipate(analysis.model, analysis.data.pose, analysis.world, analysis.fps, threat,
                        analysis.support.planted, analysis.support.ground)
     warnings = analysis.warnings + warnings + poses.notes

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import body, rules
 from .balance import PELVIS_SCALE_M, BalanceResult, Targets, balance, residuals
-from .contact import support_margin, support_polygon
+from .contact import HEIGHT_TOL_M, support_margin, support_polygon
 from .fk import world_matrices
 from .frame import character_frame
 from .pose import SIDES, PointRig, PoseState, rotvec_matrices
@@ -35,6 +35,9 @@ from .timing import STARTLE_S
 
 #: Look-ahead of the paper: 10 frames at 120 Hz.
 LOOKAHEAD_S: float = 10.0 / 120.0
+#: Foot points this close (m) to the floor count in the support polygon: the clip analysis's own height
+#: (twice the planted-foot height tolerance), so the pose and the clip agree on what supports.
+CONTACT_HEIGHT_M: float = 2.0 * HEIGHT_TOL_M
 #: COM_des is kept at least this far (m) inside the support polygon.
 POLYGON_MARGIN_M: float = 0.02
 #: A threat whose from-direction is more than 100 degrees from the facing comes "from behind" (Section VI).
@@ -200,6 +203,40 @@ def resolve_region(threat_region: str, rig: PointRig, collision: np.ndarray) -> 
     return min(heights, key=lambda k: abs(heights[k] - z))
 
 
+#: Body radii (m) around the segment lines for :func:`inside_body`: head, trunk, limbs.
+BODY_RADII_M: dict[str, float] = {"head": 0.09, "trunk": 0.12, "limb": 0.05}
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-300), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def inside_body(model: RigModel, world: np.ndarray, point: np.ndarray) -> str | None:
+    """Which body part ``point`` (world units) lies inside on the pose ``world`` (B, 4, 4), or None.
+
+    The body is approximated by capsules around its segment lines (:data:`BODY_RADII_M`): the head from
+    its joint to its top, the trunk from the neck to the mid-hip, and the arms and legs.  A threat whose
+    centre at impact is inside the body is not a threat the rules can answer (Section III-A).
+    """
+    pts = {k: v[0] for k, v in model.points(np.asarray(world, float)[None]).items()}
+    mpu = model.metres_per_unit
+    p = np.asarray(point, float)
+    mid_hip = 0.5 * (pts["hip_l"] + pts["hip_r"])
+    top = pts.get("neck", pts["head"])
+    parts = [("head", pts["head"], pts["head_top"], "head"), ("trunk", top, mid_hip, "trunk")]
+    for s, side in (("l", "left"), ("r", "right")):
+        parts += [(f"{side} arm", pts[f"shoulder_{s}"], pts[f"elbow_{s}"], "limb"),
+                  (f"{side} forearm", pts[f"elbow_{s}"], pts[f"wrist_{s}"], "limb"),
+                  (f"{side} thigh", pts[f"hip_{s}"], pts[f"knee_{s}"], "limb"),
+                  (f"{side} shin", pts[f"knee_{s}"], pts[f"ankle_{s}"], "limb")]
+    for name, a, b, kind in parts:
+        if _segment_distance(p, a, b) * mpu < BODY_RADII_M[kind]:
+            return name
+    return None
+
+
 def threat_setup(threat: Threat, model: RigModel, rig: PointRig) -> ThreatSetup:
     """The rules' view of ``threat`` on the frame of ``rig`` (the origination pose)."""
     mpu = model.metres_per_unit
@@ -262,6 +299,18 @@ def rule_steps(rig: PointRig, setup: ThreatSetup, c: Controls, k: int
     return steps
 
 
+def _guard_point(rig: PointRig, pts: np.ndarray, region: str) -> np.ndarray:
+    """(K, 3) the point Block protects (Section III-C-4, VI): the head's centre, the chest or the pelvis."""
+    if region == "pelvis":
+        return pts[:, rig.role_point("pelvis")]
+    if region == "chest" and "back" in rig.role_map:
+        return pts[:, rig.role_point("back")]
+    head = pts[:, rig.role_point("head")]
+    if "head_top" in rig.index:
+        return 0.5 * (head + pts[:, rig.index["head_top"]])
+    return head
+
+
 def block_fn(rig: PointRig, model: RigModel, setup: ThreatSetup, c: Controls, k: int,
              active: dict[str, bool] | None = None):
     """Block (Section III-C-4) as a callable on the points after the other rules (see PointRig.evaluate)."""
@@ -273,8 +322,10 @@ def block_fn(rig: PointRig, model: RigModel, setup: ThreatSetup, c: Controls, k:
         reach = {"l": np.broadcast_to(c.reach_l, (k,)), "r": np.broadcast_to(c.reach_r, (k,))}
         swivel = {"l": np.broadcast_to(c.swivel_l, (k,)), "r": np.broadcast_to(c.swivel_r, (k,))}
         lengths = {s: sum(rig.arm_lengths[s]) for s in SIDES}
+        guard = _guard_point(rig, pts, setup.region)
         bt = rules.block(reach, swivel, setup.collision, setup.travel, setup.radius, shoulders, lengths,
-                         setup.left, mpu, from_behind=setup.from_behind, head=head, active=active)
+                         setup.left, mpu, from_behind=setup.from_behind, head=head, active=active,
+                         guard=guard)
         place.active = bt.active
         targets = {s: bt.wrist[s] for s in SIDES if bt.active[s]}
         return targets, bt.swivel
@@ -292,7 +343,7 @@ def rules_pose(rig: PointRig, model: RigModel, setup: ThreatSetup, x: np.ndarray
     fn = block_fn(rig, model, setup, c, k, active)
     offset = x[:, :3] * (PELVIS_SCALE_M / model.metres_per_unit)
     state = rig.evaluate(k, pelvis_offset=offset, rotations=rule_steps(rig, setup, c, k),
-                         wrist_targets=fn, fix_feet=True)
+                         wrist_targets=fn, fix_feet=True, keep_reach=True)
     return state, fn.active
 
 
@@ -357,7 +408,7 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
     x0 = np.concatenate([np.zeros(3), c0.as_array()])
     state0, active = rules_pose(rig, model, setup, x0)
     com0 = com_of(rig, model, state0)[0]
-    max_h = 0.03 / mpu
+    max_h = CONTACT_HEIGHT_M / mpu
     poly = polygon_of(rig, state0, 0, ground, max_h)
     # COM_des: the look-ahead COM braced toward the threat, kept inside the support polygon.
     toward = rules.unit(rules.horizontal(-setup.travel))

@@ -19,10 +19,12 @@ Choices the paper leaves open, stated here:
   displacements in metres (zero while the leg IK reaches).
 * Weights (:data:`WEIGHTS`) make one centimetre of balance error cost as much as about three of hand
   displacement; control terms outside 0..1 are penalised.
-* The gradient is a forward difference evaluated for all ten coordinates in one batch (the pose model
-  is vectorised), and scipy's BFGS does the rest, started from the Gauss-Newton estimate of the
-  Hessian and stopped when an iteration gains less than :data:`FTOL` of the objective (besides BFGS's
-  own gradient tolerance).
+* The gradient is a central difference evaluated for all ten coordinates in one batch (the pose model
+  is vectorised, so 21 candidates cost about as much as one), and scipy's BFGS does the rest, started
+  from the Gauss-Newton estimate of the Hessian and stopped when an iteration gains less than
+  :data:`FTOL` of the objective (besides BFGS's own gradient tolerance).
+* The legs are kept in reach (the body is lowered where a leg could not reach its fixed ankle), so
+  the feet do not move at all; ``err_footPos`` stays as a guard.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ BOUND_WEIGHT: float = 100.0
 CONTROL_WEIGHT: float = 0.05
 N_DOF: int = 10
 #: The search stops when one BFGS iteration lowers Eq. (1) by less than this fraction of its value.
-FTOL: float = 1e-3
+FTOL: float = 3e-3
 
 
 @dataclass
@@ -113,12 +115,12 @@ def _terms(res: dict[str, np.ndarray]) -> dict[str, float]:
 
 
 def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndarray,
-            max_iter: int = 40, gtol: float = 1e-5, eps: float = 1e-6) -> BalanceResult:
+            max_iter: int = 40, gtol: float = 1e-5, eps: float = 1e-5) -> BalanceResult:
     """Minimise Eq. (1) with scipy's BFGS from the rule pose ``x0`` (Section IV).
 
     ``evaluate(X)`` takes (K, 10) candidates (pelvis offset in units of :data:`PELVIS_SCALE_M`
     metres, then the seven control terms) and returns the residuals of each term (:func:`residuals`).
-    The gradient is a forward difference of all ten coordinates in one batch.  BFGS starts from the
+    The gradient is a central difference of all ten coordinates in one batch.  BFGS starts from the
     Gauss-Newton estimate ``2 J^T J`` of the Hessian at the rule pose (the objective is a sum of
     squares, and the same batch gives ``J``), which is what lets it converge in a few iterations.
     """
@@ -129,17 +131,17 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     c0 = x0[3:]
 
     def batch(x: np.ndarray) -> np.ndarray:
-        xs = np.vstack([x[None], x[None] + steps])
+        xs = np.vstack([x[None], x[None] + steps, x[None] - steps])
         count["evals"] += 1
         return _stack(evaluate(xs), xs[:, 3:], c0)
 
     def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
         r = batch(x)
         tot = np.sum(r * r, axis=1)
-        return float(tot[0]), (tot[1:] - tot[0]) / eps
+        return float(tot[0]), (tot[1:n + 1] - tot[n + 1:]) / (2.0 * eps)
 
     r0 = batch(x0)
-    jac = ((r0[1:] - r0[0]) / eps).T                       # (R, n)
+    jac = ((r0[1:n + 1] - r0[n + 1:]) / (2.0 * eps)).T     # (R, n)
     evals, evecs = np.linalg.eigh(2.0 * jac.T @ jac)
     evals = np.maximum(evals, 1e-6 * max(float(evals.max()), 1e-12))
     hess_inv = (evecs / evals) @ evecs.T
@@ -157,8 +159,18 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     res = minimize(fun, x0, jac=True, method="BFGS", callback=stop_when_flat,
                    options={"maxiter": max_iter, "gtol": gtol, "hess_inv0": 0.5 * (hess_inv + hess_inv.T)})
     after = _terms(evaluate(res.x[None]))
+    # BFGS's "precision loss" (status 2): the line search found no lower Eq. (1) along the search
+    # direction.  The objective has kinks (legs at full stretch, arms at the end of their reach) where
+    # the optimum often sits, so the gradient need not vanish there; when that last attempt gained
+    # nothing measurable this is the optimum the search can reach.
+    precision = (int(getattr(res, "status", 0)) == 2
+                 and last["f"] - float(res.fun) <= FTOL * max(abs(float(res.fun)), 1e-12))
+    if last["stalled"]:
+        message = f"converged: an iteration improved Eq. (1) by less than {FTOL:g} of its value"
+    elif precision:
+        message = "converged: the line search found no lower value (a kink of Eq. (1))"
+    else:
+        message = str(res.message)
     return BalanceResult(x=res.x, iterations=int(res.nit), evaluations=count["evals"],
-                         success=bool(res.success) or last["stalled"] or res.fun < 1e-10,
-                         message="converged: an iteration improved Eq. (1) by less than "
-                         f"{FTOL:g} of its value" if last["stalled"] else str(res.message),
-                         errors_before=before, errors_after=after)
+                         success=bool(res.success) or last["stalled"] or precision or res.fun < 1e-10,
+                         message=message, errors_before=before, errors_after=after)

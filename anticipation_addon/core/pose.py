@@ -227,7 +227,8 @@ class PointRig:
                  swivels: dict[str, np.ndarray] | None = None,
                  arm_poles: dict[str, np.ndarray] | None = None,
                  fix_feet: bool = True, ankle_targets: dict[str, np.ndarray] | None = None,
-                 elbow_flex: dict[str, np.ndarray] | None = None, outward: bool = True) -> PoseState:
+                 elbow_flex: dict[str, np.ndarray] | None = None, outward: bool = True,
+                 keep_reach: bool = False) -> PoseState:
         """Move the points of ``k`` candidates (Sections III-C and IV).
 
         Args:
@@ -247,6 +248,8 @@ class PointRig:
             elbow_flex: side -> (K,) extra elbow flexion (radians) about the elbow's hinge axis (startle).
             outward: swivels are "outward positive" on both sides (Block); False takes them as measured by
                 :func:`.ik.swivel_angle` about the shoulder-to-wrist axis (synthesis interpolates those).
+            keep_reach: lower the body (all but the feet) where a leg could not reach its ankle, so the
+                feet stay exactly where they are (the balance search uses it: Section IV's fixed feet).
         """
         base = self.frame_positions
         if len(base) not in (1, k):
@@ -278,6 +281,8 @@ class PointRig:
                 c = e.copy()
                 flex = rotvec_matrices(axis * np.asarray(ang, float).reshape(k, 1))
                 self._turn(pts, deltas, el, flex, c, c)
+        if fix_feet and keep_reach:
+            self._keep_legs_in_reach(pts, base, ankle_targets)
         if callable(wrist_targets):
             wrist_targets, swivels = wrist_targets(pts)
         chains = []
@@ -294,6 +299,26 @@ class PointRig:
         if chains:
             self._solve_chains(pts, deltas, reached, chains, base, outward)
         return PoseState(points=pts, deltas=deltas, reached=reached)
+
+    def _keep_legs_in_reach(self, pts: np.ndarray, base: np.ndarray,
+                            ankle_targets: dict[str, np.ndarray] | None) -> None:
+        """Lower everything but the feet just enough that both legs reach their ankles (99.9% of length)."""
+        drop = np.zeros(len(pts))
+        for side in SIDES:
+            hip = pts[:, self.head_point(self.leg[side][0])]
+            ankle = base[:, self.head_point(self.leg[side][2])]
+            if ankle_targets and side in ankle_targets:
+                ankle = np.broadcast_to(ankle_targets[side], hip.shape)
+            reach = 0.999 * sum(self.leg_lengths[side])
+            d = hip - ankle
+            horiz2 = d[:, 0] ** 2 + d[:, 1] ** 2
+            top = ankle[:, 2] + np.sqrt(np.maximum(reach * reach - horiz2, 0.0))
+            drop = np.maximum(drop, d[:, 2] + ankle[:, 2] - top)
+        if np.any(drop > 0):
+            feet = np.zeros(pts.shape[1], bool)
+            for side in SIDES:
+                feet[self.foot_mask[side]] = True
+            pts[:, ~feet, 2] -= drop[:, None]
 
     def _turn(self, pts: np.ndarray, deltas: np.ndarray, bone: int, rot: np.ndarray,
               centre_old: np.ndarray, centre_new: np.ndarray) -> None:

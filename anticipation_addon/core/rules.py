@@ -54,10 +54,13 @@ STARTLE_HEAD_TOWARD: float = 0.4
 
 #: Block (Section III-C-4): the elbow swivel of the "out" end (small threats), radians from elbow-down.
 SWIVEL_OUT: float = np.radians(75.0)
-#: Block: hands are kept this far (m) in front of the collision point at the "near" end, plus the radius.
+#: Block: at the "near" end the hands are this far (m) in front of the protected point (the head's centre
+#: for a threat at the head), along the approach line.
 NEAR_CLEARANCE_M: float = 0.12
+#: Block: an arm that cannot reach the near point still blocks if it reaches this close (m) in front of it.
+MIN_CLEARANCE_M: float = 0.04
 #: Block: fraction of the arm's length (shoulder to wrist) used at the "far" end.
-FAR_REACH: float = 0.92
+FAR_REACH: float = 0.97
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -206,20 +209,22 @@ def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision
           travel: np.ndarray, radius: float, shoulders: dict[str, np.ndarray],
           arm_lengths: dict[str, float], left: np.ndarray, metres_per_unit: float,
           from_behind: bool = False, head: np.ndarray | None = None,
-          active: dict[str, bool] | None = None) -> BlockTargets:
+          active: dict[str, bool] | None = None, guard: np.ndarray | None = None) -> BlockTargets:
     """Block (Section III-C-4): hands on the threat's approach line, between the threat and the body.
 
-    The approach line runs from the collision point back toward the threat (``-travel``).  The
-    wrists sit at distance ``D`` from the collision point along it, side by side across the threat
-    (each ``min(radius / 2, 6 cm)`` off the line), with ``D`` from near (``radius + 12 cm``, just in
-    front of the target) to far (the farthest point of the line that arm reaches at 92% of its
-    length).  An arm blocks when it can reach the near point; for a threat from the side the far arm
-    cannot, and keeps its pose.  For a threat from behind (Section VI) the hands go to a roughly
-    protective place behind the head instead and the reach is not controlled.
+    The approach line runs through the collision point along the threat's travel.  The wrists sit
+    on it, side by side across the threat (each ``min(radius / 2, 6 cm)`` off the line), at a distance
+    ``D`` along it toward the threat from near to far: near is 12 cm in front of the protected point
+    (``guard``: the head's centre for a threat at the head, after Lean and Turn have moved it away, so
+    the hands stay between the threat and the body), far is the farthest point of the line that arm
+    reaches at 97% of its length.  An arm blocks when it reaches the line at least 4 cm in front of the
+    protected point (as far out as it can when that is short of the near point); for a threat from the
+    side the far arm cannot, and keeps its pose.  For a threat from behind (Section VI) the hands go to
+    a roughly protective place behind the head instead and the reach is not controlled.
 
-    ``shoulders`` and ``head`` are (K, 3) (the pose after the other rules); ``reach`` and ``swivel``
-    map side -> (K,) control terms in 0..1.  ``active`` fixes which arms block (the balance search
-    keeps the rule pose's choice so that the objective stays smooth).
+    ``shoulders``, ``head`` and ``guard`` are (K, 3) (the pose after the other rules); ``reach`` and
+    ``swivel`` map side -> (K,) control terms in 0..1.  ``active`` fixes which arms block (the balance
+    search keeps the rule pose's choice so that the objective stays smooth).
     """
     u = -unit(np.asarray(travel, float))          # from the collision point toward the threat
     side_axis = cross3(u, UP)
@@ -229,8 +234,9 @@ def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision
     if np.dot(side_axis, left) < 0:
         side_axis = -side_axis                     # +side_axis points to the character's left
     offset = min(0.5 * radius, 0.06 / metres_per_unit)
-    near = radius + NEAR_CLEARANCE_M / metres_per_unit
     collision = np.asarray(collision, float)
+    protect = collision if guard is None else np.atleast_2d(np.asarray(guard, float))
+    near = np.atleast_1d((protect - collision) @ u) + NEAR_CLEARANCE_M / metres_per_unit
     targets, swivels, act = {}, {}, {}
     for side, sgn in (("l", 1.0), ("r", -1.0)):
         s = np.atleast_2d(np.asarray(shoulders[side], float))
@@ -243,10 +249,18 @@ def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision
             act[side] = True if active is None else active[side]
         else:
             far = _far_point(s, line0, u, FAR_REACH * arm_lengths[side])
-            ok = bool(np.isfinite(far[0]) and far[0] >= near) if active is None else active[side]
+            near_k = np.broadcast_to(near, (k,))
+            # An arm that cannot reach the near point but still reaches the line in front of the
+            # protected point blocks as far out as it can.
+            lowest = near_k - (NEAR_CLEARANCE_M - MIN_CLEARANCE_M) / metres_per_unit
+            full = _far_point(s, line0, u, arm_lengths[side])  # the whole arm's reach decides whether it can
+            ok = bool(np.isfinite(full[0]) and full[0] >= lowest[0]) if active is None else active[side]
+            far = np.where(np.isfinite(far), far, full)
             act[side] = ok
-            far = np.where(np.isfinite(far), np.maximum(far, near), near)
-            dist = near + c_reach * (far - near)
+            far = np.where(np.isfinite(far), far, near_k)
+            near_k = np.minimum(near_k, np.maximum(far, lowest))
+            far = np.maximum(far, near_k)
+            dist = near_k + c_reach * (far - near_k)
             targets[side] = line0[None, :] + dist[:, None] * u[None, :]
         c_sw = np.broadcast_to(np.clip(np.asarray(swivel[side], float), 0.0, 1.0), (k,))
         swivels[side] = SWIVEL_OUT * c_sw

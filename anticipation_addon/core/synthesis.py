@@ -35,7 +35,7 @@ from .pose import SIDES, PointRig
 from .rig import RigModel
 from .rotations import normalise_quaternions, quaternion_multiply
 from .skeleton import PoseChannels
-from .timing import Timing, ease
+from .timing import STARTLE_RANGE_S, Timing, ease
 
 #: Balance keeps COM_des this far (m) inside the frame's support polygon (the key poses, already
 #: balanced with a larger margin, are left as they are).
@@ -156,7 +156,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     startle_frame = None
     i_s = None
     if poses.startle is not None and t.startle is not None:
-        i_s = index_of(round(t.startle))
+        i_s = index_of(_startle_key_frame(t))
         if frames_all[i_s] < frames_all[i_p]:
             startle_frame = float(frames_all[i_s])
             key_frames["startle"] = int(round(startle_frame))
@@ -332,6 +332,14 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     return Synthesis(frames=frames, pose=pose, timing=t, support_side=support, key_frames=key_frames,
                      com=com, com_des=des, margin_m=margins, feet=feet_pts,
                      stats={"balance_shift_max_m": float(np.abs(shift).max() * mpu)})
+
+
+def _startle_key_frame(t: Timing) -> float:
+    """The whole frame nearest the startle peak whose time after recognition stays in 130-180 ms."""
+    lo = t.recognize + STARTLE_RANGE_S[0] * t.fps
+    hi = t.recognize + STARTLE_RANGE_S[1] * t.fps
+    f = float(np.clip(round(t.startle), np.ceil(lo - 1e-9), np.floor(hi + 1e-9)))
+    return f if lo - 1e-9 <= f <= hi + 1e-9 else float(round(t.startle))
 
 
 def _local(frames: np.ndarray, clip_index: int, frames_all: np.ndarray) -> int:
