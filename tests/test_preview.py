@@ -245,7 +245,7 @@ def _wrists(arm, tp) -> dict[str, np.ndarray]:
 
 def test_live_update_moves_the_hands_toward_the_new_approach_line_in_place(preview_mod):
     # a slow baseball at the head: the arms block (Section III-C-4)
-    arm, threat = _scene(preset="baseball", distance=0.0)
+    arm, threat = _scene(preset="baseball", distance=0.15)  # at the head (its centre would be inside it)
     scene = bpy.context.scene
     pg = threat.anticipation_threat
     pg.speed = 5.0

@@ -93,8 +93,20 @@ def _current(obj: bpy.types.Object, names: list[str], prop: str, width: int) -> 
     return buf.reshape(-1, width)[[order[n] for n in names]].astype(float)
 
 
-def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = None, frames=None
-                       ) -> tuple[PoseChannels, dict[str, list[str]]]:
+def _rest_values(n: int, prop: str, width: int) -> np.ndarray:
+    """(B, width) the rest value of ``prop``: zero location, unit scale, identity rotation."""
+    out = np.zeros((n, width))
+    if prop == "scale":
+        out[:] = 1.0
+    elif prop == "rotation_quaternion":
+        out[:, 0] = 1.0
+    elif prop == "rotation_axis_angle":
+        out[:, 2] = 1.0  # angle 0 about +Y, Blender's default
+    return out
+
+
+def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = None, frames=None,
+                       unkeyed: str = "current") -> tuple[PoseChannels, dict[str, list[str]]]:
     """Channels of every bone of ``obj`` on ``frames``, from ``action`` (Section III-B skeleton pose).
 
     ``action`` defaults to the object's active action, ``frames`` to every integer frame of the
@@ -102,6 +114,9 @@ def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = 
     dict ``bone -> ['location' | 'rotation' | 'scale']`` of channels that have no keys in the action
     (they take the pose bone's current value, as Blender does).  A connected bone's location is never
     reported: Blender ignores it.  Rotations are read in each bone's own rotation mode.
+
+    ``unkeyed="rest"`` gives unkeyed channels their rest values instead: the right reading of an action
+    that is not the one on the armature now (the pose bones then hold another action's values).
     """
     skel = skeleton_from_armature(obj)
     if action is None:
@@ -128,7 +143,8 @@ def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = 
 
     def channel(prop: str, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(F, B, width) values and (B,) whether any curve animated the property."""
-        vals = np.repeat(_current(obj, names, prop, width)[None], n_frames, axis=0)
+        base = _rest_values(n_bones, prop, width) if unkeyed == "rest" else _current(obj, names, prop, width)
+        vals = np.repeat(base[None], n_frames, axis=0)
         keyed = np.zeros(n_bones, dtype=bool)
         for (bone, p), by_index in curves.items():
             if p != prop:

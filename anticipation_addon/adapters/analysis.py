@@ -40,11 +40,15 @@ class Analysis:
         return self.data.fps
 
 
-def analyse(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | None = None) -> Analysis:
-    """Map, read and measure ``obj``'s active action (every frame by default).  RigError on bad input."""
+def analyse(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | None = None,
+            action: bpy.types.Action | None = None, unkeyed: str | None = None) -> Analysis:
+    """Map, read and measure ``obj``'s ``action`` (default: its active action; every frame by default).
+
+    ``unkeyed``: see :func:`.rig.read_action`.  RigError on bad input.
+    """
     require_armature(obj)
     role_map_for(obj)  # fails early with the missing roles
-    data = read_action(obj, scene, frames)
+    data = read_action(obj, scene, frames, action, unkeyed)
     if len(data.frames) == 0:
         raise RigError(f"the action {data.action.name!r} of {obj.name!r} has no frames")
     from .armature import skeleton_from_armature
@@ -172,13 +176,22 @@ def cached_analysis(obj: bpy.types.Object, scene: bpy.types.Scene) -> Analysis:
 
     if is_previewing(obj):  # the active action is a pose preview: read the user's own action
         return analysis_for(obj, scene)
-    key = _signature(obj, scene)
+    source = _bake_source(obj)  # the active action is a bake result: read the motion it was baked from
+    key = _signature(obj, scene) + (source.as_pointer() if source is not None else 0,)
     hit = _CACHE.get(key)
     if hit is None:
         if len(_CACHE) > 8:
             _CACHE.clear()
-        hit = _CACHE[key] = analyse(obj, scene)
+        hit = _CACHE[key] = analyse(obj, scene, action=source)
     return hit
+
+
+def _bake_source(obj: bpy.types.Object) -> bpy.types.Action | None:
+    """The source action of ``obj``'s active action when that is a bake result (adapters.bake), else None."""
+    ad = obj.animation_data
+    action = ad.action if ad else None
+    name = action.get("anticipation_source") if action is not None else None
+    return bpy.data.actions.get(str(name)) if name else None
 
 
 def clear_cache() -> None:

@@ -466,7 +466,8 @@ def bake_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene, physics: b
             try:
                 threat, _ = checked_threat(threat_obj, scene)
                 if analysis is None or analysis.obj != arm or analysis.data.action != source:
-                    analysis = analyse(arm, scene)
+                    # Unkeyed channels at rest: after an earlier bake the pose bones hold its values.
+                    analysis = analyse(arm, scene, unkeyed="rest")
             except (PoseError, RigError) as exc:
                 raise BakeError(str(exc)) from None
             t_read = time.perf_counter()

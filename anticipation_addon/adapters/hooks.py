@@ -49,10 +49,42 @@ def rig_metres_per_unit(arm: bpy.types.Object) -> float:
         return threat_props.default_metres_per_unit(arm)
 
 
+def rig_target_point(arm: bpy.types.Object, scene: bpy.types.Scene, frame: int,
+                     region: str) -> tuple[np.ndarray, str]:
+    """(world point, bone) a threat is aimed at on ``frame``, read from the character's own motion.
+
+    The same regions as :func:`..properties.threat.default_target_point`, but from the clip's forward
+    kinematics rather than the evaluated pose bones, so that a pose preview or a baked result on the
+    armature does not move the target.
+    """
+    from ..core import threat as core_threat
+    from ..core.fk import heads_tails
+
+    try:
+        a = cached_analysis(arm, scene)
+    except RigError:
+        return threat_props.default_target_point(arm, scene, frame, region)
+    i = _frame_index(a, frame)
+    skel, rm = a.model.skeleton, a.model.role_map
+    heads, tails = heads_tails(a.world[i:i + 1], skel)
+    region = "head" if region == "auto" else region
+    if region == "pelvis":
+        b = rm["pelvis"][0]
+        return heads[0, skel.index(b)], b
+    if region == "chest" and "back" in rm:
+        b = rm["back"][0]
+        j = skel.index(b)
+        return 0.5 * (heads[0, j] + tails[0, j]), b
+    b = rm["head"][0]
+    j = skel.index(b)
+    return core_threat.head_centre(heads[0, j], tails[0, j], a.model.metres_per_unit, a.model.height_m), b
+
+
 def install() -> None:
     """Point the threat layer's hooks at the rig model."""
     threat_props.HOOKS.facing = rig_facing
     threat_props.HOOKS.floor = rig_floor
+    threat_props.HOOKS.target_point = rig_target_point
     threat_props.HOOKS.metres_per_unit = rig_metres_per_unit
 
 
@@ -60,4 +92,5 @@ def uninstall() -> None:
     """Restore the threat layer's defaults."""
     threat_props.HOOKS.facing = threat_props.default_facing
     threat_props.HOOKS.floor = threat_props.default_floor
+    threat_props.HOOKS.target_point = threat_props.default_target_point
     threat_props.HOOKS.metres_per_unit = threat_props.default_metres_per_unit

@@ -122,11 +122,20 @@ def scene_fps(scene: bpy.types.Scene) -> float:
     return scene.render.fps / scene.render.fps_base
 
 
-def read_action(obj: bpy.types.Object, scene: bpy.types.Scene,
-                frames: np.ndarray | None = None) -> ActionData:
-    """Read the armature's active action on ``frames`` (default: every integer frame of its range)."""
-    action = active_action(obj)
-    pose, missing = read_pose_channels(obj, action, frames)
+def read_action(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | None = None,
+                action: bpy.types.Action | None = None, unkeyed: str | None = None) -> ActionData:
+    """Read ``action`` (default: the armature's active action) on ``frames`` (default: every integer frame
+    of its range).
+
+    ``unkeyed``: what channels without keys take, "current" (the pose bones' values, as Blender shows
+    them) or "rest"; by default "current" for the active action and "rest" for another one (the pose
+    bones then carry the other action's values).
+    """
+    active = active_action(obj) if action is None else getattr(obj.animation_data, "action", None)
+    action = action if action is not None else active
+    if unkeyed is None:
+        unkeyed = "current" if action == active else "rest"
+    pose, missing = read_pose_channels(obj, action, frames, unkeyed=unkeyed)
     return ActionData(action=action, pose=pose, fps=scene_fps(scene), missing=missing)
 
 

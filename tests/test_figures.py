@@ -1,0 +1,261 @@
+"""The paper's figures rendered headless with Workbench: ``python -m anticipation_addon figure4`` (Fig. 4,
+Section III-C) in a subprocess, and the Fig. 2 / Fig. 5 strip (Section IV) in process, on .blend files made
+from a real clip with Blender's BVH importer.  What a reader of the figure needs: the grid's layout, the
+colours (origination blue, sustained orange, threat red), poses that visibly change along each row, and
+the user's file, action and scene left exactly as they were."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+ROOT = Path(__file__).resolve().parents[1]
+CLIP = "cmu_131_01_start_walk_stop_3dsmax"   # 3dsMax CMU naming; its first seconds are a stance
+CELL = (120, 150)
+GAP, SPLIT_GAP = 6, 18                        # the grid's layout (figures.compose_grid)
+#: Mean absolute difference (0..255) between two cells that show different poses.  Two renders of the
+#: same pose differ by 0; the characters and threats cover about a tenth of a cell.
+MIN_CELL_DIFF = 1.0
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "anticipation_addon", "figure4", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _masks(img: np.ndarray) -> dict[str, np.ndarray]:
+    """Pixels of each figure colour (Workbench object colours under the studio light)."""
+    r, g, b = (img[..., k].astype(int) for k in range(3))
+    return {
+        "orange": (r > 170) & (g > 60) & (g < 190) & (b < 90) & (r - g > 50),
+        "yellow": (r > 150) & (g > 120) & (b < 80) & (r - g < 60),
+        "blue": (b > 120) & (b - r > 50) & (b - g > 20),
+        "red": (r > 140) & (r - g > 35) & (np.abs(g - b) < 35),      # the see-through threat
+        "green": (g > 100) & (g - r > 40) & (g - b > 20),            # the support polygon
+    }
+
+
+def _cell(img: np.ndarray, row: int, col: int, split_after: int | None = 0) -> np.ndarray:
+    w, h = CELL
+    x = col * (w + GAP) + (SPLIT_GAP - GAP if split_after is not None and col > split_after else 0)
+    y = row * (h + GAP)
+    return img[y:y + h, x:x + w].astype(float)
+
+
+@pytest.fixture(scope="module")
+def blends(tmp_path_factory) -> dict:
+    """A real clip saved as .blend (no threat), the same with a threat Empty, and a file with no armature."""
+    from conftest import import_clip, reset_blender
+
+    import anticipation_addon
+
+    tmp = tmp_path_factory.mktemp("figure4")
+    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
+    if registered_here:
+        anticipation_addon.register()
+    try:
+        arm = import_clip(CLIP)
+        out = {"tmp": tmp, "armature": arm.name, "action": arm.animation_data.action.name}
+        out["clip"] = tmp / "clip.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(out["clip"]), copy=True)
+        scene = bpy.context.scene
+        scene.frame_set(60)
+        arm.select_set(True)
+        bpy.context.view_layer.objects.active = arm
+        assert bpy.ops.anticipation.add_threat() == {"FINISHED"}
+        out["threat_frame"] = bpy.context.active_object.anticipation_threat.impact_frame
+        out["threat"] = tmp / "threat.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(out["threat"]), copy=True)
+        reset_blender()
+        bpy.ops.mesh.primitive_cube_add()
+        out["no_armature"] = tmp / "cube.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(out["no_armature"]), copy=True)
+    finally:
+        if registered_here:
+            anticipation_addon.unregister()
+    return out
+
+
+@pytest.fixture(scope="module")
+def grid(blends) -> dict:
+    """figure4 run once on the clip with no threat (the default volleyball at the head, a stance frame)."""
+    from anticipation_addon.adapters.render import read_png
+
+    png = blends["tmp"] / "fig4.png"
+    before = _digest(blends["clip"])
+    proc = _run(str(blends["clip"]), "-o", str(png), "--cell", f"{CELL[0]}x{CELL[1]}")
+    return {"proc": proc, "png": png, "before": before,
+            "img": read_png(png)[..., :3] if png.exists() else None}
+
+
+def test_grid_layout_origination_and_three_rows_of_five(grid):
+    proc = grid["proc"]
+    assert proc.returncode == 0, proc.stderr
+    assert "wrote" in proc.stdout and "15 sustained poses" in proc.stdout
+    img = grid["img"]
+    w, h = CELL
+    assert img.shape == (3 * h + 2 * GAP, 6 * w + 4 * GAP + SPLIT_GAP, 3)
+    # The origination pose stands alone in the middle of the first column, in blue, under the legend.
+    legend = _cell(img, 0, 0)
+    assert np.mean(legend.max(axis=-1) < 200) > 0.005                     # grey to black text
+    assert not any(m.any() for m in _masks(legend.astype(np.uint8)).values())
+    assert np.all(_cell(img, 2, 0) == 255)
+    orig = _masks(_cell(img, 1, 0))
+    assert orig["blue"].mean() > 0.01 and orig["orange"].mean() < 1e-3 and orig["red"].mean() < 1e-3
+    # Every other cell: an orange sustained pose with its (red) threat in view.
+    for r in range(3):
+        for c in range(1, 6):
+            m = _masks(_cell(img, r, c))
+            assert m["orange"].mean() > 0.01, (r, c)
+            assert m["red"].sum() > 20, f"threat not visible in cell {(r, c)}"
+            assert m["blue"].mean() < 1e-3, (r, c)
+
+
+def test_poses_change_along_every_row(grid):
+    img = grid["img"]
+    assert img is not None, grid["proc"].stderr
+    orig = _cell(img, 1, 0)
+    for r in range(3):
+        cells = [_cell(img, r, c) for c in range(1, 6)]
+        for c, (a, b) in enumerate(zip(cells, cells[1:], strict=False)):
+            diff = float(np.abs(a - b).mean())
+            assert diff > MIN_CELL_DIFF, f"row {r}: cells {c + 1} and {c + 2} look the same ({diff:.2f})"
+        # The bodies differ, not only the threats: compare the character's pixels (orange) themselves.
+        bodies = [_masks(x.astype(np.uint8))["orange"] for x in cells]
+        assert max(float(np.mean(bodies[0] != b)) for b in bodies[1:]) > 0.005, f"row {r}: same body"
+    for c in range(1, 6):  # and no sustained pose is the origination pose
+        assert float(np.abs(_cell(img, 1, c) - orig).mean()) > MIN_CELL_DIFF
+
+
+def test_figure4_saves_nothing(grid, blends):
+    assert grid["proc"].returncode == 0, grid["proc"].stderr
+    assert _digest(blends["clip"]) == grid["before"]
+    bpy.ops.wm.open_mainfile(filepath=str(blends["clip"]))
+    arm = bpy.data.objects[blends["armature"]]
+    assert [a.name for a in bpy.data.actions] == [blends["action"]]
+    assert arm.animation_data.action.name == blends["action"]
+
+
+def test_threat_empty_gives_the_impact_frame(blends):
+    from anticipation_addon.adapters.render import read_png
+
+    png = blends["tmp"] / "fig4_threat.png"
+    proc = _run(str(blends["threat"]), "-o", str(png), "--cell", "64x80")
+    assert proc.returncode == 0, proc.stderr
+    assert f"at frame {blends['threat_frame']:g} " in proc.stdout
+    assert "Threat" in proc.stdout  # the poses are those of the file's threat Empty
+    assert read_png(png).shape[:2] == (3 * 80 + 2 * GAP, 6 * 64 + 4 * GAP + SPLIT_GAP)
+
+
+@pytest.mark.parametrize("case", ["no_armature", "missing_file", "bad_cell", "frame_outside"])
+def test_bad_input_one_line_error_and_no_png(blends, case):
+    png = blends["tmp"] / f"bad_{case}.png"
+    args = {
+        "no_armature": [str(blends["no_armature"])],
+        "missing_file": [str(blends["tmp"] / "nope.blend")],
+        "bad_cell": [str(blends["clip"]), "--cell", "big"],
+        "frame_outside": [str(blends["clip"]), "--frame", "99999"],
+    }[case]
+    proc = _run(*args, "-o", str(png))
+    assert proc.returncode != 0
+    errors = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower() and "EGL" not in ln]
+    assert len(errors) == 1, proc.stderr
+    assert {"no_armature": "no armature", "missing_file": "no such file", "bad_cell": "WIDTHxHEIGHT",
+            "frame_outside": "outside"}[case] in errors[0]
+    assert not png.exists()
+
+
+# --------------------------------------------------------------------------------------------------------
+# In process: posing without touching the action, and the Fig. 2 / 5 strip
+# --------------------------------------------------------------------------------------------------------
+
+def _datablocks() -> dict[str, int]:
+    """How many datablocks of each kind the file has (Blender's own "Render Result" image aside)."""
+    out = {k: len(getattr(bpy.data, k)) for k in ("actions", "objects", "meshes", "materials", "scenes",
+                                                    "worlds", "cameras", "curves", "collections")}
+    out["images"] = sum(1 for i in bpy.data.images if i.type != "RENDER_RESULT")
+    return out
+
+
+def _pose_matrices(obj) -> np.ndarray:
+    buf = np.empty(len(obj.pose.bones) * 16, np.float32)
+    obj.pose.bones.foreach_get("matrix", buf)
+    return buf.reshape(-1, 4, 4)
+
+
+@pytest.fixture
+def clip_arm():
+    from conftest import import_clip
+
+    import anticipation_addon
+
+    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
+    if registered_here:
+        anticipation_addon.register()
+    try:
+        arm = import_clip(CLIP)
+        bpy.context.scene.frame_set(40)
+        yield arm
+    finally:
+        if registered_here:
+            anticipation_addon.unregister()
+
+
+def test_posed_shows_the_pose_and_restores_the_action(clip_arm):
+    from anticipation_addon import compat
+    from anticipation_addon.adapters.analysis import analyse
+    from anticipation_addon.adapters.figures import pose_world_matrices, posed
+    from anticipation_addon.core.anticipation import frame_channels
+    from anticipation_addon.core.fk import world_matrices
+
+    arm = clip_arm
+    a = analyse(arm, bpy.context.scene)
+    action = arm.animation_data.action
+    slot = arm.animation_data.action_slot.identifier if compat.HAS_SLOTTED_ACTIONS else None
+    counts, before = _datablocks(), _pose_matrices(arm)
+    pose = frame_channels(a.data.pose, 200)   # another frame's pose, shown at the current frame 40
+    expected = world_matrices(a.model.skeleton, pose)[0]
+    with posed(arm, pose):
+        got = pose_world_matrices(arm, a.model.skeleton.names)
+        assert arm.animation_data.action != action
+    height = a.model.height_units
+    assert np.abs(got[:, :3, 3] - expected[:, :3, 3]).max() < 1e-5 * height
+    assert arm.animation_data.action == action
+    if slot is not None:
+        assert arm.animation_data.action_slot.identifier == slot
+    assert _datablocks() == counts
+    np.testing.assert_allclose(_pose_matrices(arm), before, atol=1e-5 * height)
+
+
+def test_balance_figure_colours_and_clean_up(clip_arm, tmp_path):
+    from anticipation_addon.adapters.figures import render_balance_figure
+    from anticipation_addon.adapters.render import read_png
+
+    arm = clip_arm
+    action = arm.animation_data.action
+    counts, before = _datablocks(), _pose_matrices(arm)
+    scenes = [s.name for s in bpy.data.scenes]
+    path = render_balance_figure(arm, bpy.context.scene, tmp_path / "fig2.png", cell=CELL)
+    img = read_png(path)[..., :3]
+    assert img.shape == (CELL[1], 3 * CELL[0] + 2 * GAP, 3)
+    cells = [_masks(_cell(img, 0, c, split_after=None).astype(np.uint8)) for c in range(3)]
+    for c, colour in enumerate(("blue", "yellow", "orange")):
+        assert cells[c][colour].mean() > 0.01, colour
+        assert cells[c]["green"].sum() > 5, f"support polygon not visible in cell {c}"
+    assert cells[0]["red"].sum() == 0 and cells[1]["red"].sum() > 20 and cells[2]["red"].sum() > 20
+    # Nothing of the figure is left behind; the user's action, pose and scenes are as they were.
+    assert _datablocks() == counts
+    assert [s.name for s in bpy.data.scenes] == scenes
+    assert arm.animation_data.action == action
+    np.testing.assert_allclose(_pose_matrices(arm), before, atol=1e-5, rtol=1e-5)  # float32 matrices
