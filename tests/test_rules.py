@@ -597,12 +597,16 @@ def test_no_rule_rotation_exceeds_table_i(name):
 def test_full_size_and_speed_reach_table_i_and_the_back_takes_the_missing_waist():
     """At full size and speed from straight in front the spine reaches its Table I maxima: turn 65 deg of
     the neck, and the rest of the half turn on back/waist/pelvis up to 8/12/20 deg; lean 50 deg in all,
-    split 30/20/50% over pelvis/waist/back (Section III-C-1, 2); clavicles at 35 deg.  On the Eyes JAPAN rig
-    (no waist bone) the chest carries the waist's share."""
+    split 30/20/50% over pelvis/waist/back (Section III-C-1, 2), and the neck tilting back GAZE_KEEP of it
+    (our addition, within its Table I 50 deg) so the face stays level; clavicles at 35 deg.  On the Eyes
+    JAPAN rig (no waist bone) the chest carries the waist's share."""
+    from anticipation_addon.core.rules import GAZE_KEEP
+
+    neck = GAZE_KEEP * 50.0
     for name, expect in (("cmu_131_01_start_walk_stop_3dsmax", {"pelvis": (15, 20), "waist": (10, 12),
-                                                                   "back": (25, 8), "neck": (0, 65)}),
+                                                                   "back": (25, 8), "neck": (neck, 65)}),
                          ("eyesjapan_fighting-31-syotei-yokoyama", {"pelvis": (15, 20), "back": (35, 20),
-                                                                      "neck": (0, 65)})):
+                                                                      "neck": (neck, 65)})):
         clip = clip_data(name)
         m = clip.model
         c = make_case(clip, IMPACT_FRAMES[name][0], 0.0, 0.0, 1.0, 30.0)

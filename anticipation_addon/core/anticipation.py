@@ -274,7 +274,7 @@ def rule_steps(rig: PointRig, setup: ThreatSetup, c: Controls, k: int
     """Lean Away, Turn Away and Recoil (Section III-C-1..3): ordered joint rotations of ``k`` candidates."""
     steps: list[tuple[str, np.ndarray]] = []
     lean = rules.lean_away(np.broadcast_to(c.lean, (k,)), setup.travel, setup.region)
-    for joint in ("pelvis", "waist", "back"):
+    for joint in ("pelvis", "waist", "back", "neck"):
         r = _present(rig, joint)
         if r is not None:
             steps.append((r, lean[joint]))

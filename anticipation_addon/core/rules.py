@@ -45,6 +45,10 @@ TURN_SHARE: dict[str, float] = {"back": 0.50, "waist": 0.30, "pelvis": 0.20}
 #: which the 30/20/50% split reproduces joint by joint.
 MAX_LEAN_DEG: float = sum(TABLE_I[j][0] for j in LEAN_SHARE)
 
+#: Fraction of the trunk's lean that the neck takes back so the face stays nearly level (our addition:
+#: without it a 40-degree lean tips the face up and bares the throat, against Recoil's intent).
+GAZE_KEEP: float = 0.6
+
 #: The paper's speed slider (Section III-A, a spiked volleyball) in m/s.
 SPEED_RANGE: tuple[float, float] = (23.0, 30.0)
 
@@ -126,9 +130,10 @@ def lean_away(lean: np.ndarray | float, travel: np.ndarray, region: str = "head"
     up vector tilts toward the direction the threat travels, away from it); the total lean
     ``lean * 50 deg`` is split 30/20/50% over pelvis, waist and back, each within Table I.  For impacts
     to the trunk (Section VI) the lean is negated for the pelvis and blended for the chest, so the
-    target withdraws while the rest of the body counterbalances.
+    target withdraws while the rest of the body counterbalances.  Beyond the paper, the neck turns back
+    :data:`GAZE_KEEP` of the trunk's lean (the head withdraws with the trunk, but stays nearly upright).
 
-    Returns joint -> (K, 3) world rotation vectors.
+    Returns joint -> (K, 3) world rotation vectors (pelvis, waist, back, and the neck's counter-tilt).
     """
     lean = np.atleast_1d(np.asarray(lean, float))
     sign = LEAN_REGION_SIGN.get(region, 1.0) if region_blend is None else float(region_blend)
@@ -139,6 +144,12 @@ def lean_away(lean: np.ndarray | float, travel: np.ndarray, region: str = "head"
         limit = np.radians(TABLE_I[joint][0])
         angle = np.clip(total * share, -limit, limit)
         out[joint] = angle[:, None] * axis[None, :]
+    # The neck takes back part of the lean (within its Table I X/Y limit) so the face does not tip up
+    # and bare the throat while the trunk withdraws: the eyes stay on the threat (our addition).
+    neck_limit = np.radians(TABLE_I["neck"][0])
+    neck = np.clip(-GAZE_KEEP * sum(np.clip(total * sh, -np.radians(TABLE_I[j][0]), np.radians(TABLE_I[j][0]))
+                                    for j, sh in LEAN_SHARE.items()), -neck_limit, neck_limit)
+    out["neck"] = neck[:, None] * axis[None, :]
     return out
 
 
