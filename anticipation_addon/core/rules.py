@@ -169,7 +169,8 @@ def turn_angle_needed(head_facing: np.ndarray, travel: np.ndarray, toward_left: 
     # Near +-180 degrees the sign of arctan2 is noise: decide by the side the threat comes from.
     from_left = np.sum(-unit(horizontal(travel)) * toward_left, axis=-1)
     near_pi = np.abs(np.abs(phi) - np.pi) < 1e-3
-    phi = np.where(near_pi, np.where(from_left >= 0.0, -np.pi, np.pi), phi)
+    # Straight from the front (within rounding): always turn right, whatever the noise says.
+    phi = np.where(near_pi, np.where(from_left >= -1e-6, -np.pi, np.pi), phi)
     return phi
 
 

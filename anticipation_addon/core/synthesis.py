@@ -30,7 +30,6 @@ import numpy as np
 from .anticipation import AnticipationPoses, clamp_into_polygon, com_weights, foot_point_indices
 from .contact import support_margin, support_polygon
 from .fk import world_matrices
-from .ik import swivel_angle
 from .pose import SIDES, PointRig
 from .rig import RigModel
 from .rotations import normalise_quaternions, quaternion_multiply
@@ -44,7 +43,23 @@ SYNTH_MARGIN_M: float = 0.005
 EDGE_S: float = 0.1
 #: A foot point counts as on the ground within this height (m) of the floor.
 CONTACT_HEIGHT_M: float = 0.03
-ARM_POLE = np.array([0.0, 0.0, -1.0])
+
+
+def _unit3(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _slerp_dirs(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(N, 3) unit directions spherically interpolated from ``a`` to ``b`` (N, 3) by ``w`` (N,)."""
+    cos = np.clip(np.sum(a * b, axis=1), -1.0, 1.0)
+    theta = np.arccos(cos)
+    s = np.sin(theta)
+    far = s < 1e-6
+    wa = np.where(far, 1.0 - w, np.sin((1.0 - w) * theta) / np.where(far, 1.0, s))
+    wb = np.where(far, w, np.sin(w * theta) / np.where(far, 1.0, s))
+    out = wa[:, None] * a + wb[:, None] * b
+    n = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.where(n > 1e-9, out / np.maximum(n, 1e-12), a)
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -115,6 +130,9 @@ def _phase(frames: np.ndarray, segs: list[Segment]) -> tuple[np.ndarray, np.ndar
         span = max(sg.end - sg.start, 1e-9)
         idx[inside] = i
         w[inside] = ease((frames[inside] - sg.start) / span)
+    after = frames > segs[-1].end + 1e-9  # the whole frame after a fractional return: on the mocap
+    idx[after] = len(segs) - 1
+    w[after] = 1.0
     return idx, w
 
 
@@ -269,17 +287,22 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
 
     ankle_t = {s: blend_path(f"ankle_{s}", straight=False) for s in SIDES}
     wrist_t = {s: blend_path(f"wrist_{s}", straight=True) for s in SIDES}
-    # Elbow swivels at the segment ends, interpolated.
-    swivel = {}
+    # The elbow's swivel (Section V-A-1): its direction off the shoulder-wrist axis is interpolated
+    # (spherically) from one key to the next and given to the arm IK as its pole with zero swivel, so the
+    # elbow turns smoothly about the arm and meets each key exactly; an angle about one fixed pole
+    # (straight down) would jump wherever the arm's axis passes close to that pole.
+    arm_pole = {}
     for s in SIDES:
-        vals = {}
+        offs = {}
         for n, r in rigs.items():
             sh, el, wr = (r.positions[r.role_point(f"{j}_{s}")] for j in ("shoulder", "elbow", "wrist"))
-            vals[n] = float(swivel_angle(sh, el, wr, ARM_POLE)[0])
-        st = np.array([vals[a] for a in ends_of[:-1]])
-        en = np.array([vals[b] for b in ends_of[1:]])
-        en = st + (en - st + np.pi) % (2 * np.pi) - np.pi   # the short way round
-        swivel[s] = _blend_values(seg_idx, w, st, en)
+            axis = _unit3(wr - sh)
+            o = (el - sh) - np.dot(el - sh, axis) * axis
+            offs[n] = o / max(np.linalg.norm(o), 1e-12)
+        st = np.stack([offs[a] for a in ends_of[:-1]])
+        en = np.stack([offs[b] for b in ends_of[1:]])
+        arm_pole[s] = _slerp_dirs(st[seg_idx], en[seg_idx], w)
+    swivel = {s: np.zeros(len(frames)) for s in SIDES}
     # Root at the support foot: translate the body so its support ankle follows its blended path.
     a_pt = rig.role_point(f"ankle_{support}")
     root_shift = ankle_t[support] - rig.frame_positions[:, a_pt]
@@ -294,7 +317,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
         off = root_shift.copy()
         off[:, :2] += shift_xy
         return rig.evaluate(k, pelvis_offset=off, wrist_targets=wrist_t, swivels=swivel,
-                            arm_poles={s: ARM_POLE for s in SIDES}, fix_feet=True, ankle_targets=ankle_t,
+                            arm_poles=arm_pole, fix_feet=True, ankle_targets=ankle_t,
                             outward=False)
 
     state = evaluate(np.zeros((k, 2)))

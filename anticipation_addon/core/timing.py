@@ -54,8 +54,9 @@ class Timing:
 
     @property
     def window(self) -> tuple[int, int]:
-        """First and last integer frames the synthesis writes (recognition to return)."""
-        return int(np.ceil(self.recognize - 1e-9)), int(np.floor(self.ret + 1e-9))
+        """First and last whole frames the synthesis writes: recognition to the first whole frame at or after
+        the return, which is back on the mocap."""
+        return int(np.ceil(self.recognize - 1e-9)), int(np.ceil(self.ret - 1e-9))
 
 
 def timing(impact_frame: float, fps: float, ttc: float, startle: bool = True,
@@ -74,12 +75,13 @@ def timing(impact_frame: float, fps: float, ttc: float, startle: bool = True,
         raise TimingError(f"the startle must peak 130-180 ms after recognition, not "
                           f"{startle_s * 1000:.0f} ms")
     rec = impact_frame - ttc * fps
-    if first_frame is not None and rec < first_frame - 1e-6:
+    # A hundredth of a frame short is rounding (a BVH's 0.008333 s reads as 120.0048 fps), not a lack of time.
+    if first_frame is not None and rec < first_frame - 0.01:
         have = (impact_frame - first_frame) / fps
+        needed = ttc * fps - (impact_frame - first_frame)
         raise TimingError(f"the impact at frame {impact_frame:g} leaves only {have:.3f} s after the clip's "
                           f"start (frame {first_frame:g}) but the recognition time (TTC) is {ttc:.3f} s: "
-                          f"move the impact at least {ttc * fps - (impact_frame - first_frame):.1f} frames "
-                          f"later or shorten the TTC")
+                          f"move the impact at least {needed:.2f} frames later or shorten the TTC")
     sustain = impact_frame - slack_s * fps
     st = rec + startle_s * fps if startle else None
     if st is not None and st >= sustain:
