@@ -124,7 +124,7 @@ def _at(case: str, fps: tuple[int, ...], reason: str) -> dict[str, str]:
 
 
 UPPER_ARM = ("where the straight hand path passes close to the shoulder (the arm folds to ~0.1 of its "
-             "length) the upper arm twists 40-150 deg in one frame; the elbow direction is slerped between keys")
+             "length) the upper arm twists 40-150 deg in one frame (elbow direction slerped between keys)")
 SEAMS = f"{LEG_IK}; {HAND_AT_KEY}"
 KNOWN: dict[str, dict[str, str]] = _known(
     test_planted_feet_do_not_slide_more_than_the_mocap={
