@@ -38,9 +38,19 @@ def clip_path(name: str) -> Path:
 
 
 def reset_blender() -> None:
+    """A factory-fresh empty scene, without handlers that other tests' add-ons (Rigify) left behind.
+
+    Rigify, enabled by the tests that build its meta-rig, keeps persistent load handlers that fail (and
+    print to stderr) once a factory reset has removed its properties; a user's fresh Blender has none.
+    """
     import bpy
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
+    for name in dir(bpy.app.handlers):
+        handlers = getattr(bpy.app.handlers, name)
+        if isinstance(handlers, list):
+            for fn in [h for h in handlers if getattr(h, "__module__", "").startswith("rigify")]:
+                handlers.remove(fn)
 
 
 def import_clip(name: str):
