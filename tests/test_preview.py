@@ -473,7 +473,7 @@ def test_pose_panel_reads_out_the_last_solve(preview_mod):
 
 
 def test_any_threat_in_the_parameter_ranges_previews_a_finite_pose_or_changes_nothing(preview_mod):
-    from hypothesis import HealthCheck, given, settings
+    from hypothesis import HealthCheck, example, given, settings
     from hypothesis import strategies as st
 
     from anticipation_addon.properties.threat import aim_object
@@ -486,6 +486,9 @@ def test_any_threat_in_the_parameter_ranges_previews_a_finite_pose_or_changes_no
     outcomes = {"shown": 0, "refused": 0}
 
     @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
+    # Both outcomes on every run, whatever the draws: a good threat, and one with a negative speed.
+    @example(speed=26.0, ttc=0.5, size=0.3, azimuth=0.0, elevation=0.0, distance=0.25, brace=0.1, frame=FRAME)
+    @example(speed=-1.0, ttc=0.5, size=0.3, azimuth=0.0, elevation=0.0, distance=0.25, brace=0.1, frame=FRAME)
     @given(speed=st.floats(-5.0, 60.0), ttc=st.floats(0.0, 3.0), size=st.floats(0.0, 1.0),
            azimuth=st.floats(-180.0, 180.0), elevation=st.floats(-80.0, 80.0), distance=st.floats(0.0, 1.5),
            brace=st.floats(0.0, 0.5), frame=st.sampled_from([1, 60, FRAME, 400, 5000]))
