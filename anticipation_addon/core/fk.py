@@ -30,6 +30,7 @@ import numpy as np
 
 from .rotations import matrices_to_quaternions, quaternions_to_matrices
 from .skeleton import PoseChannels, Skeleton
+from .vec import affine_inverse, inverse3
 
 #: ``Bone.inherit_scale`` modes implemented (all of Blender's).
 INHERIT_SCALE_MODES: tuple[str, ...] = ("FULL", "FIX_SHEAR", "ALIGNED", "AVERAGE", "NONE", "NONE_LEGACY")
@@ -495,15 +496,17 @@ def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequen
         par_mats = np.broadcast_to(np.eye(4), (len(frames), len(idx), 4, 4)).copy()
         has_parent = parents[idx] >= 0
         par_mats[:, has_parent] = mats[:, parents[child]]
-        basis[:, idx] = np.linalg.solve(par_mats @ rel, mats[:, idx])
+        # A closed-form inverse rather than solve/inv: numpy's batched LAPACK calls on many 4x4 systems
+        # go through a threaded OpenBLAS and cost milliseconds each.
+        basis[:, idx] = affine_inverse(par_mats @ rel) @ mats[:, idx]
     for i in np.flatnonzero(~simple & wanted):
         p = int(parents[i])
         rotscale, loc_mat, post_scale = _parent_transform(skel, i, None if p < 0 else mats[:, p], offs[i])
         m = mats[:, i].copy()
         m[:, :3, :3] /= np.where(post_scale == 0.0, 1.0, post_scale)[:, None, :]
-        b = np.linalg.solve(np.broadcast_to(rotscale, m.shape), m)
+        b = affine_inverse(np.broadcast_to(rotscale, m.shape)) @ m
         lm = np.broadcast_to(loc_mat, m.shape)
-        b[:, :3, 3] = np.linalg.solve(lm[:, :3, :3], (m[:, :3, 3] - lm[:, :3, 3])[..., None])[..., 0]
+        b[:, :3, 3] = (inverse3(lm[:, :3, :3]) @ (m[:, :3, 3] - lm[:, :3, 3])[..., None])[..., 0]
         basis[:, i] = b
     loc, rot, scale = _decompose(basis)
     loc[:, np.asarray(skel.connected, bool)] = 0.0

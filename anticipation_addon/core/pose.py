@@ -28,7 +28,7 @@ from .fk import channels_from_pose_matrices
 from .ik import DEFAULT_POLE, two_bone_ik
 from .roles import RoleMap
 from .skeleton import PoseChannels, Skeleton
-from .vec import cross3
+from .vec import affine_inverse, cross3, inverse3
 
 #: Torso joints in the order the rules apply them (root first: each rotation acts on the last one's result).
 TORSO_ORDER: tuple[str, ...] = ("pelvis", "waist", "back", "neck", "head", "clavicle_l", "clavicle_r")
@@ -405,12 +405,15 @@ class PointRig:
         skel = self.skel
         obj = skel.object_matrix
         obj3 = obj[:3, :3]
-        obj_inv = np.linalg.inv(obj)
+        obj_inv = affine_inverse(obj)
         rows = np.arange(len(state.points)) if i is None else np.array([i])
         f = len(rows)
         worlds = self.worlds if len(self.worlds) == len(state.points) else self.worlds[[0]]
         worlds = np.broadcast_to(worlds, (len(state.points),) + worlds.shape[1:])[rows]
-        arm_deltas = _polar(np.linalg.inv(obj3) @ state.deltas[rows] @ obj3)
+        arm_deltas = inverse3(obj3) @ state.deltas[rows] @ obj3
+        gram = obj3.T @ obj3
+        if not np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12):
+            arm_deltas = _polar(arm_deltas)  # a non-uniformly scaled object: the nearest rotations
         mats = np.broadcast_to(np.eye(4), (f, len(skel), 4, 4)).copy()
         bones = np.array(self.bones, int)
         old_arm = obj_inv @ worlds[:, bones]

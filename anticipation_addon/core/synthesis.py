@@ -342,7 +342,9 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
             d = np.zeros((k, 2))
             d[:, j] = eps
             jac[:, :, j] = (np.einsum("n,knj->kj", weights, evaluate(shift + d).points)[:, :2] - c0) / eps
-        step = np.linalg.solve(jac + 1e-9 * np.eye(2), r[..., None])[..., 0]
+        a, b, c, d = jac[:, 0, 0] + 1e-9, jac[:, 0, 1], jac[:, 1, 0], jac[:, 1, 1] + 1e-9
+        det = a * d - b * c
+        step = np.stack([d * r[:, 0] - b * r[:, 1], a * r[:, 1] - c * r[:, 0]], axis=1) / det[:, None]
         shift -= step
         if np.max(np.abs(r)) * mpu < 1e-4:
             break

@@ -26,3 +26,28 @@ def horizontal(v: np.ndarray) -> np.ndarray:
     out = np.array(v, float, copy=True)
     out[..., 2] = 0.0
     return out
+
+
+def inverse3(m: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 3, 3) matrices by the adjugate (no LAPACK call: numpy's batched inverse goes
+    through a threaded OpenBLAS that costs milliseconds per call on small batches)."""
+    m = np.asarray(m, float)
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    co = np.stack([np.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
+                   np.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
+                   np.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1)], -2)
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return co / det[..., None, None]
+
+
+def affine_inverse(m: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 4, 4) affine matrices (last row 0, 0, 0, 1), without LAPACK (see :func:`inverse3`)."""
+    m = np.asarray(m, float)
+    inv = np.zeros_like(m)
+    r = inverse3(m[..., :3, :3])
+    inv[..., :3, :3] = r
+    inv[..., :3, 3] = -np.einsum("...ij,...j->...i", r, m[..., :3, 3])
+    inv[..., 3, 3] = 1.0
+    return inv
