@@ -201,6 +201,35 @@ def bench_pose(path: Path) -> None:
           f"(min {min(iters)}, max {max(iters)})")
 
 
+@section("bake", "kinematic bake of one threat on a 120 Hz clip: real-time factor and its split, Section V")
+def bench_bake(path: Path) -> None:
+    """Clip seconds of the baked window (recognition to return) per second of compute (aim >= 20x)."""
+    import bpy
+    import numpy as np
+
+    import anticipation_addon
+    from anticipation_addon.adapters.bake import bake_threat, create_threat
+
+    clip = MOCAP_DIR / "cmu_131_01_start_walk_stop_3dsmax.bvh"
+    obj = load_clip(clip if clip.exists() else path)
+    if not hasattr(bpy.types.Object, "anticipation_threat"):
+        anticipation_addon.register()
+    scene = bpy.context.scene
+    threat = create_threat(obj, scene, frame=95, azimuth_deg=20.0, startle=True, name="bench")
+    runs = [bake_threat(threat, scene).report for _ in range(3)]
+    best = min(runs, key=lambda r: r["timings_s"]["total"])
+    t = best["timings_s"]
+    window_s = (best["window"][1] - best["window"][0] + 1) / best["fps"]
+    parts = ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in t.items() if k != "total")
+    median = np.median([r["timings_s"]["total"] for r in runs]) * 1e3
+    total = t["total"] * 1e3
+    rate = window_s / t["total"]
+    rate_no_read = window_s / (t["total"] - t["read"])
+    print(f"bake: window {window_s:.2f} s of clip at {best['fps']:.0f} fps in {total:.0f} ms ({parts}): "
+          f"real-time factor {rate:.1f}x, {rate_no_read:.1f}x without reading the action; aim 20x "
+          f"(best of {len(runs)}; median total {median:.0f} ms)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", action="append", choices=sorted(SECTIONS), metavar="NAME",
