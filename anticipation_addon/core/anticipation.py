@@ -423,13 +423,19 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
                       torso=state0.deltas[0, torso_slots], pelvis_z=float(state0.points[0, pelvis_idx, 2]),
                       feet=rig.positions[feet_idx])
 
+    centres: dict[bytes, PoseState] = {}  # the pose at each point the search evaluated, to reuse
+
     def evaluate(xs: np.ndarray) -> dict[str, np.ndarray]:
         st, _ = rules_pose(rig, model, setup, xs, active)
+        reached = {k: v[:1] for k, v in st.reached.items()}
+        centres[xs[0].tobytes()] = PoseState(st.points[:1], st.deltas[:1], reached)
         com = com_of(rig, model, st)
         return residuals(st, com, targets, wrist_idx, torso_slots, pelvis_idx, feet_idx, mpu)
 
     result = balance(evaluate, x0)
-    state1, _ = rules_pose(rig, model, setup, result.x[None], active)
+    state1 = centres.get(np.asarray(result.x, float).tobytes())
+    if state1 is None:
+        state1, _ = rules_pose(rig, model, setup, result.x[None], active)
     com1 = com_of(rig, model, state1)[0]
     c1 = Controls.from_array(result.x[3:]).clipped()
     return SustainedResult(

@@ -130,10 +130,18 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     count = {"evals": 0}
     c0 = x0[3:]
 
+    seen: dict[bytes, dict[str, np.ndarray]] = {}  # the terms at each centre evaluated, to reuse
+
     def batch(x: np.ndarray) -> np.ndarray:
         xs = np.vstack([x[None], x[None] + steps, x[None] - steps])
         count["evals"] += 1
-        return _stack(evaluate(xs), xs[:, 3:], c0)
+        terms = evaluate(xs)
+        seen[np.asarray(x, float).tobytes()] = {k: v[:1] for k, v in terms.items()}
+        return _stack(terms, xs[:, 3:], c0)
+
+    def terms_at(x: np.ndarray) -> dict[str, float]:
+        hit = seen.get(np.asarray(x, float).tobytes())
+        return _terms(hit if hit is not None else evaluate(np.asarray(x, float)[None]))
 
     def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
         r = batch(x)
@@ -145,7 +153,7 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     evals, evecs = np.linalg.eigh(2.0 * jac.T @ jac)
     evals = np.maximum(evals, 1e-6 * max(float(evals.max()), 1e-12))
     hess_inv = (evecs / evals) @ evecs.T
-    before = _terms(evaluate(x0[None]))
+    before = terms_at(x0)
     last = {"f": float(np.sum(r0[0] ** 2)), "stalled": False}
 
     def stop_when_flat(intermediate_result) -> None:
@@ -158,7 +166,7 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
 
     res = minimize(fun, x0, jac=True, method="BFGS", callback=stop_when_flat,
                    options={"maxiter": max_iter, "gtol": gtol, "hess_inv0": 0.5 * (hess_inv + hess_inv.T)})
-    after = _terms(evaluate(res.x[None]))
+    after = terms_at(res.x)
     # BFGS's "precision loss" (status 2): the line search found no lower Eq. (1) along the search
     # direction.  The objective has kinks (legs at full stretch, arms at the end of their reach) where
     # the optimum often sits, so the gradient need not vanish there; when that last attempt gained
