@@ -65,6 +65,22 @@ def import_clip(name: str):
     return obj
 
 
+@pytest.fixture(scope="module")
+def addon():
+    """The add-on registered as Blender would (its CLASSES, properties, handlers and hooks), and
+    unregistered afterwards if this module registered it."""
+    import bpy
+
+    import anticipation_addon
+
+    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
+    if registered_here:
+        anticipation_addon.register()
+    yield anticipation_addon
+    if registered_here:
+        anticipation_addon.unregister()
+
+
 @pytest.fixture
 def clean_scene():
     """An empty factory scene."""

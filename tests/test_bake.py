@@ -36,17 +36,6 @@ EYES = "eyesjapan_fighting-01-provocation-takiguchi"  # 30 fps, inches
 POSE_TOL = 1e-5   # of the character's height
 
 
-@pytest.fixture(scope="module")
-def addon():
-    import anticipation_addon
-
-    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
-    if registered_here:
-        anticipation_addon.register()
-    yield anticipation_addon
-    if registered_here:
-        anticipation_addon.unregister()
-
 
 def _keys(action, obj) -> dict:
     """Every key (frame, value) of every F-Curve of ``action`` for ``obj``, as Blender stores them."""

@@ -28,18 +28,6 @@ CLIP = "cmu_131_01_start_walk_stop_3dsmax"   # CMU units, 120 fps; a stance at i
 FRAME = 65
 
 
-@pytest.fixture(scope="module")
-def addon():
-    """The add-on registered as Blender would (its classes, properties and hooks)."""
-    import anticipation_addon
-
-    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
-    if registered_here:
-        anticipation_addon.register()
-    yield anticipation_addon
-    if registered_here:
-        anticipation_addon.unregister()
-
 
 def _all_fcurves(action) -> list:
     if hasattr(action, "fcurves"):                   # Blender 4.2: legacy actions

@@ -16,18 +16,6 @@ CMU = "cmu_02_01_walk"                           # CMU units, 120 fps, a walk
 CMU_FRAME = 150
 
 
-@pytest.fixture(scope="module")
-def addon():
-    """The add-on registered as Blender would (its CLASSES, pointer properties and handler)."""
-    import anticipation_addon
-
-    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
-    if registered_here:
-        anticipation_addon.register()
-    yield anticipation_addon
-    if registered_here:
-        anticipation_addon.unregister()
-
 
 @pytest.fixture
 def preview_mod(addon):

@@ -199,18 +199,6 @@ def test_aim_azimuth_is_relative_to_the_characters_facing(az, expected, turn_deg
 bpy = pytest.importorskip("bpy")
 
 
-@pytest.fixture(scope="module")
-def addon():
-    """The add-on registered as Blender would (its CLASSES and pointer properties)."""
-    import anticipation_addon
-
-    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
-    if registered_here:
-        anticipation_addon.register()
-    yield anticipation_addon
-    if registered_here:
-        anticipation_addon.unregister()
-
 
 def _fcurves(arm):
     action = arm.animation_data.action

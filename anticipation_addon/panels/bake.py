@@ -6,22 +6,15 @@ import bpy
 
 from ..adapters.bake import is_bake_result, last_report
 from ..operators.bake import armature_of
-from ..properties.threat import is_threat
+from .common import SidebarPanel
 
 
-class ANTICIPATION_PT_bake(bpy.types.Panel):
+class ANTICIPATION_PT_bake(SidebarPanel, bpy.types.Panel):
     """Bake (Sections V-A and V-B): the anticipation as a new action, markers and the threat's path."""
 
     bl_idname = "ANTICIPATION_PT_bake"
     bl_label = "Bake"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Anticipation"
 
-    @classmethod
-    def poll(cls, context) -> bool:
-        obj = context.active_object
-        return obj is not None and (obj.type == "ARMATURE" or is_threat(obj))
 
     def draw(self, context):
         layout = self.layout

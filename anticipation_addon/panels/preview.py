@@ -6,25 +6,18 @@ import bpy
 
 from ..adapters.preview import is_previewing, last_solve
 from ..operators.preview import previewing_armature
-from ..properties.threat import is_threat
+from .common import SidebarPanel
 
 _CONTROL_LABELS = (("lean", "Lean"), ("turn", "Turn"), ("recoil", "Recoil"), ("reach_l", "Reach L"),
                    ("reach_r", "Reach R"), ("swivel_l", "Swivel L"), ("swivel_r", "Swivel R"))
 
 
-class ANTICIPATION_PT_pose(bpy.types.Panel):
+class ANTICIPATION_PT_pose(SidebarPanel, bpy.types.Panel):
     """Pose (Sections III-C and IV): the sustained pose of a threat, previewed on its armature."""
 
     bl_idname = "ANTICIPATION_PT_pose"
     bl_label = "Pose"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Anticipation"
 
-    @classmethod
-    def poll(cls, context) -> bool:
-        obj = context.active_object
-        return obj is not None and (obj.type == "ARMATURE" or is_threat(obj))
 
     def draw(self, context):
         layout = self.layout

@@ -5,6 +5,7 @@ from __future__ import annotations
 import bpy
 
 from ..core.roles import LABELS, REQUIRED
+from .common import SidebarPanel
 
 
 class ANTICIPATION_UL_roles(bpy.types.UIList):
@@ -21,14 +22,11 @@ class ANTICIPATION_UL_roles(bpy.types.UIList):
         row.prop_search(item, "bone", obj.data, "bones", text="")
 
 
-class ANTICIPATION_PT_rig(bpy.types.Panel):
+class ANTICIPATION_PT_rig(SidebarPanel, bpy.types.Panel):
     """Rig: which bones play the paper's roles, and the character's height and mass."""
 
     bl_idname = "ANTICIPATION_PT_rig"
     bl_label = "Rig"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Anticipation"
 
     @classmethod
     def poll(cls, context) -> bool:

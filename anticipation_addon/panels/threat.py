@@ -4,22 +4,16 @@ from __future__ import annotations
 
 import bpy
 
-from ..properties.threat import check_object, is_threat, scene_threats, threat_metres_per_unit
+from ..properties.threat import check_object, scene_threats, threat_metres_per_unit
+from .common import SidebarPanel
 
 
-class ANTICIPATION_PT_threat(bpy.types.Panel):
+class ANTICIPATION_PT_threat(SidebarPanel, bpy.types.Panel):
     """Threat (Section III-A): what is thrown at the character, how fast, from where and when."""
 
     bl_idname = "ANTICIPATION_PT_threat"
     bl_label = "Threat"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Anticipation"
 
-    @classmethod
-    def poll(cls, context) -> bool:
-        obj = context.active_object
-        return obj is not None and (obj.type == "ARMATURE" or is_threat(obj))
 
     def draw(self, context):
         layout = self.layout
