@@ -133,7 +133,7 @@ KNOWN: dict[str, dict[str, str]] = _known(
         **_at(LEFT80, (120,), UPPER_ARM), **_at(ELEFT90, (24, 60, 120), UPPER_ARM),
         **_at(ERIGHT60, FPS, UPPER_ARM)},
     test_no_velocity_jump_at_the_blend_seams={
-        **_at(FRONT, FPS, SEAMS), **_at(LEFT80, (24, 120), SEAMS), **_at(RIGHT70, (24, 60, 120), SEAMS),
+        **_at(FRONT, FPS, SEAMS), **_at(LEFT80, (120,), SEAMS), **_at(RIGHT70, (60, 120), SEAMS),
         **_at(EFRONT, FPS, SEAMS), **_at(ELEFT90, (30, 60, 120), SEAMS),
         **_at(ERIGHT60, (30, 60, 120), SEAMS)},
     test_peak_joint_speeds_converge_with_the_frame_rate={

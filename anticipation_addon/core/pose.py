@@ -228,7 +228,7 @@ class PointRig:
                  arm_poles: dict[str, np.ndarray] | None = None,
                  fix_feet: bool = True, ankle_targets: dict[str, np.ndarray] | None = None,
                  elbow_flex: dict[str, np.ndarray] | None = None, outward: bool = True,
-                 keep_reach: bool = False) -> PoseState:
+                 keep_reach: bool = False, leg_poles: dict[str, np.ndarray] | None = None) -> PoseState:
         """Move the points of ``k`` candidates (Sections III-C and IV).
 
         Args:
@@ -250,6 +250,8 @@ class PointRig:
                 :func:`.ik.swivel_angle` about the shoulder-to-wrist axis (synthesis interpolates those).
             keep_reach: lower the body (all but the feet) where a leg could not reach its ankle, so the
                 feet stay exactly where they are (the balance search uses it: Section IV's fixed feet).
+            leg_poles: side -> (K, 3) the direction each knee points to off its hip-ankle line (default:
+                where it points now).
         """
         base = self.frame_positions
         if len(base) not in (1, k):
@@ -295,7 +297,8 @@ class PointRig:
                 target = base[:, self.head_point(self.leg[side][2])]
                 if ankle_targets and side in ankle_targets:
                     target = ankle_targets[side]
-                chains.append(("leg_" + side, self.leg[side], np.broadcast_to(target, (k, 3)), None, None))
+                pole = None if leg_poles is None else leg_poles.get(side)
+                chains.append(("leg_" + side, self.leg[side], np.broadcast_to(target, (k, 3)), pole, None))
         if chains:
             self._solve_chains(pts, deltas, reached, chains, base, outward)
         return PoseState(points=pts, deltas=deltas, reached=reached)
@@ -353,7 +356,7 @@ class PointRig:
                 axis = target - r
                 axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
                 off = (m - r) - np.sum((m - r) * axis, axis=1, keepdims=True) * axis
-                p = off
+                p = off if pole is None else np.broadcast_to(pole, (k, 3))
                 sw.append(np.zeros(k))
             roots.append(r)
             mids.append(m)

@@ -303,6 +303,18 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
         en = np.stack([offs[b] for b in ends_of[1:]])
         arm_pole[s] = _slerp_dirs(st[seg_idx], en[seg_idx], w)
     swivel = {s: np.zeros(len(frames)) for s in SIDES}
+    # The knees the same way: their direction off the hip-ankle line slerped from key to key.
+    leg_pole = {}
+    for s in SIDES:
+        offs = {}
+        for n, r in rigs.items():
+            hp, kn, an = (r.positions[r.role_point(f"{j}_{s}")] for j in ("hip", "knee", "ankle"))
+            axis = _unit3(an - hp)
+            o = (kn - hp) - np.dot(kn - hp, axis) * axis
+            offs[n] = o / max(np.linalg.norm(o), 1e-12)
+        st = np.stack([offs[a] for a in ends_of[:-1]])
+        en = np.stack([offs[b] for b in ends_of[1:]])
+        leg_pole[s] = _slerp_dirs(st[seg_idx], en[seg_idx], w)
     # Root at the support foot: translate the body so its support ankle follows its blended path.
     a_pt = rig.role_point(f"ankle_{support}")
     root_shift = ankle_t[support] - rig.frame_positions[:, a_pt]
@@ -318,7 +330,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
         off[:, :2] += shift_xy
         return rig.evaluate(k, pelvis_offset=off, wrist_targets=wrist_t, swivels=swivel,
                             arm_poles=arm_pole, fix_feet=True, ankle_targets=ankle_t,
-                            outward=False)
+                            outward=False, leg_poles=leg_pole)
 
     state = evaluate(np.zeros((k, 2)))
     polys = []
