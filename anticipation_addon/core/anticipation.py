@@ -335,7 +335,8 @@ def block_fn(rig: PointRig, model: RigModel, setup: ThreatSetup, c: Controls, k:
 
 
 def rules_pose(rig: PointRig, model: RigModel, setup: ThreatSetup, x: np.ndarray,
-               active: dict[str, bool] | None = None) -> tuple[PoseState, dict[str, bool]]:
+               active: dict[str, bool] | None = None,
+               track: np.ndarray | None = None) -> tuple[PoseState, dict[str, bool]]:
     """The rule pose of ``K`` candidates ``x`` (K, 10): pelvis offset (in 0.1 m) then the control terms."""
     x = np.atleast_2d(x)
     k = len(x)
@@ -343,7 +344,7 @@ def rules_pose(rig: PointRig, model: RigModel, setup: ThreatSetup, x: np.ndarray
     fn = block_fn(rig, model, setup, c, k, active)
     offset = x[:, :3] * (PELVIS_SCALE_M / model.metres_per_unit)
     state = rig.evaluate(k, pelvis_offset=offset, rotations=rule_steps(rig, setup, c, k),
-                         wrist_targets=fn, fix_feet=True, keep_reach=True)
+                         wrist_targets=fn, fix_feet=True, keep_reach=True, track=track)
     return state, fn.active
 
 
@@ -423,19 +424,15 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
                       torso=state0.deltas[0, torso_slots], pelvis_z=float(state0.points[0, pelvis_idx, 2]),
                       feet=rig.positions[feet_idx])
 
-    centres: dict[bytes, PoseState] = {}  # the pose at each point the search evaluated, to reuse
+    tracked = np.arange(len(torso_slots))  # the search keeps only the torso's rotation deltas
 
     def evaluate(xs: np.ndarray) -> dict[str, np.ndarray]:
-        st, _ = rules_pose(rig, model, setup, xs, active)
-        reached = {k: v[:1] for k, v in st.reached.items()}
-        centres[xs[0].tobytes()] = PoseState(st.points[:1], st.deltas[:1], reached)
+        st, _ = rules_pose(rig, model, setup, xs, active, track=torso_slots)
         com = com_of(rig, model, st)
-        return residuals(st, com, targets, wrist_idx, torso_slots, pelvis_idx, feet_idx, mpu)
+        return residuals(st, com, targets, wrist_idx, tracked, pelvis_idx, feet_idx, mpu)
 
     result = balance(evaluate, x0)
-    state1 = centres.get(np.asarray(result.x, float).tobytes())
-    if state1 is None:
-        state1, _ = rules_pose(rig, model, setup, result.x[None], active)
+    state1, _ = rules_pose(rig, model, setup, result.x[None], active)
     com1 = com_of(rig, model, state1)[0]
     c1 = Controls.from_array(result.x[3:]).clipped()
     return SustainedResult(

@@ -228,7 +228,8 @@ class PointRig:
                  arm_poles: dict[str, np.ndarray] | None = None,
                  fix_feet: bool = True, ankle_targets: dict[str, np.ndarray] | None = None,
                  elbow_flex: dict[str, np.ndarray] | None = None, outward: bool = True,
-                 keep_reach: bool = False, leg_poles: dict[str, np.ndarray] | None = None) -> PoseState:
+                 keep_reach: bool = False, leg_poles: dict[str, np.ndarray] | None = None,
+                 track: np.ndarray | None = None) -> PoseState:
         """Move the points of ``k`` candidates (Sections III-C and IV).
 
         Args:
@@ -252,13 +253,17 @@ class PointRig:
                 feet stay exactly where they are (the balance search uses it: Section IV's fixed feet).
             leg_poles: side -> (K, 3) the direction each knee points to off its hip-ankle line (default:
                 where it points now).
+            track: slots (of :attr:`bones`) whose world rotation deltas to keep, in that order, in the
+                returned state (default: every bone's; the balance search only needs the torso's).
         """
         base = self.frame_positions
         if len(base) not in (1, k):
             raise ValueError(f"a rig of {len(base)} frames evaluates {len(base)} candidates, not {k}")
         base = np.broadcast_to(base, (k,) + base.shape[1:])
         pts = base.copy()
-        deltas = np.broadcast_to(np.eye(3), (k, len(self.bones), 3, 3)).copy()
+        subs = self.sub if track is None else self._tracked(tuple(int(t) for t in track))
+        n_tracked = len(self.bones) if track is None else len(track)
+        deltas = np.broadcast_to(np.eye(3), (k, n_tracked, 3, 3)).copy()
         reached: dict[str, np.ndarray] = {}
         if pelvis_offset is not None:
             pts += np.asarray(pelvis_offset, float).reshape(k, 1, 3)
@@ -270,7 +275,7 @@ class PointRig:
             mats = rotvec_matrices(np.concatenate([rv for _, rv in steps])).reshape(len(steps), k, 3, 3)
             for (bone, _), rot in zip(steps, mats, strict=True):
                 c = pts[:, self.head_point(bone)].copy()
-                self._turn(pts, deltas, bone, rot, c, c)
+                self._turn(pts, deltas, bone, rot, c, c, subs)
         if elbow_flex:
             for side, ang in elbow_flex.items():
                 sh, el, wr = self.arm[side]
@@ -282,7 +287,7 @@ class PointRig:
                 axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
                 c = e.copy()
                 flex = rotvec_matrices(axis * np.asarray(ang, float).reshape(k, 1))
-                self._turn(pts, deltas, el, flex, c, c)
+                self._turn(pts, deltas, el, flex, c, c, subs)
         if fix_feet and keep_reach:
             self._keep_legs_in_reach(pts, base, ankle_targets)
         if callable(wrist_targets):
@@ -300,7 +305,7 @@ class PointRig:
                 pole = None if leg_poles is None else leg_poles.get(side)
                 chains.append(("leg_" + side, self.leg[side], np.broadcast_to(target, (k, 3)), pole, None))
         if chains:
-            self._solve_chains(pts, deltas, reached, chains, base, outward)
+            self._solve_chains(pts, deltas, reached, chains, base, outward, subs)
         return PoseState(points=pts, deltas=deltas, reached=reached)
 
     def _keep_legs_in_reach(self, pts: np.ndarray, base: np.ndarray,
@@ -323,17 +328,29 @@ class PointRig:
                 feet[self.foot_mask[side]] = True
             pts[:, ~feet, 2] -= drop[:, None]
 
+    def _tracked(self, track: tuple[int, ...]) -> dict[int, np.ndarray]:
+        """Bone -> positions in ``track`` of the tracked slots in its subtree (cached per ``track``)."""
+        cache = self.__dict__.setdefault("_tracked_cache", {})
+        hit = cache.get(track)
+        if hit is None:
+            pos = np.arange(len(track))
+            tr = np.array(track, int)
+            hit = cache[track] = {b: pos[(tr >= sl.start) & (tr < sl.stop)] for b, sl in self.sub.items()}
+        return hit
+
     def _turn(self, pts: np.ndarray, deltas: np.ndarray, bone: int, rot: np.ndarray,
-              centre_old: np.ndarray, centre_new: np.ndarray) -> None:
+              centre_old: np.ndarray, centre_new: np.ndarray, subs: dict | None = None) -> None:
         """Turn what bone ``bone`` carries by ``rot`` about ``centre_old``, then move it to ``centre_new``."""
         m = self.moved[bone]
         local = pts[:, m] - centre_old[:, None, :]
         pts[:, m] = local @ rot.transpose(0, 2, 1) + centre_new[:, None, :]
-        sub = self.sub[bone]
+        sub = (self.sub if subs is None else subs)[bone]
+        if not isinstance(sub, slice) and len(sub) == 0:
+            return
         deltas[:, sub] = rot[:, None] @ deltas[:, sub]
 
     def _solve_chains(self, pts: np.ndarray, deltas: np.ndarray, reached: dict[str, np.ndarray],
-                      chains: list, base: np.ndarray, outward: bool = True) -> None:
+                      chains: list, base: np.ndarray, outward: bool = True, subs: dict | None = None) -> None:
         """Re-solve arm and leg chains by two-bone IK in one batch (Sections III-C-4, IV, V-A).
 
         Arms: elbow swivel from ``pole`` (default elbow down), positive outward on both sides; the hand
@@ -374,12 +391,12 @@ class PointRig:
         for j, (key, (b0, b1, b2), _t, _p, _s) in enumerate(chains):
             rows = slice(j * k, (j + 1) * k)
             reached[key] = ok[rows]
-            self._turn(pts, deltas, b0, a1[rows], r[rows], r[rows])
-            self._turn(pts, deltas, b1, a2[rows], mid[rows], mid[rows])
+            self._turn(pts, deltas, b0, a1[rows], r[rows], r[rows], subs)
+            self._turn(pts, deltas, b1, a2[rows], mid[rows], mid[rows], subs)
             if key.startswith("leg"):
                 # The foot keeps its origination orientation and sits at its (reached) ankle position.
                 mask = self.foot_mask[key[-1]]
-                deltas[:, self.sub[b2]] = np.eye(3)
+                deltas[:, (self.sub if subs is None else subs)[b2]] = np.eye(3)
                 a0 = base[:, self.head_point(b2)]
                 pts[:, mask] = base[:, mask] + (end[rows] - a0)[:, None, :]
 
