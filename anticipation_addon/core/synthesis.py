@@ -290,31 +290,25 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     # The elbow's swivel (Section V-A-1): its direction off the shoulder-wrist axis is interpolated
     # (spherically) from one key to the next and given to the arm IK as its pole with zero swivel, so the
     # elbow turns smoothly about the arm and meets each key exactly; an angle about one fixed pole
-    # (straight down) would jump wherever the arm's axis passes close to that pole.
-    arm_pole = {}
-    for s in SIDES:
-        offs = {}
-        for n, r in rigs.items():
-            sh, el, wr = (r.positions[r.role_point(f"{j}_{s}")] for j in ("shoulder", "elbow", "wrist"))
-            axis = _unit3(wr - sh)
-            o = (el - sh) - np.dot(el - sh, axis) * axis
-            offs[n] = o / max(np.linalg.norm(o), 1e-12)
-        st = np.stack([offs[a] for a in ends_of[:-1]])
-        en = np.stack([offs[b] for b in ends_of[1:]])
-        arm_pole[s] = _slerp_dirs(st[seg_idx], en[seg_idx], w)
+    # (straight down) would jump wherever the arm's axis passes close to that pole.  The knees likewise.
+
+    def mid_joint_poles(chain: tuple[str, str, str]) -> dict[str, np.ndarray]:
+        out = {}
+        for s in SIDES:
+            offs = {}
+            for n, r in rigs.items():
+                root, mid, end = (r.positions[r.role_point(f"{j}_{s}")] for j in chain)
+                axis = _unit3(end - root)
+                o = (mid - root) - np.dot(mid - root, axis) * axis
+                offs[n] = o / max(np.linalg.norm(o), 1e-12)
+            st = np.stack([offs[a] for a in ends_of[:-1]])
+            en = np.stack([offs[b] for b in ends_of[1:]])
+            out[s] = _slerp_dirs(st[seg_idx], en[seg_idx], w)
+        return out
+
+    arm_pole = mid_joint_poles(("shoulder", "elbow", "wrist"))
+    leg_pole = mid_joint_poles(("hip", "knee", "ankle"))
     swivel = {s: np.zeros(len(frames)) for s in SIDES}
-    # The knees the same way: their direction off the hip-ankle line slerped from key to key.
-    leg_pole = {}
-    for s in SIDES:
-        offs = {}
-        for n, r in rigs.items():
-            hp, kn, an = (r.positions[r.role_point(f"{j}_{s}")] for j in ("hip", "knee", "ankle"))
-            axis = _unit3(an - hp)
-            o = (kn - hp) - np.dot(kn - hp, axis) * axis
-            offs[n] = o / max(np.linalg.norm(o), 1e-12)
-        st = np.stack([offs[a] for a in ends_of[:-1]])
-        en = np.stack([offs[b] for b in ends_of[1:]])
-        leg_pole[s] = _slerp_dirs(st[seg_idx], en[seg_idx], w)
     # Root at the support foot: translate the body so its support ankle follows its blended path.
     a_pt = rig.role_point(f"ankle_{support}")
     root_shift = ankle_t[support] - rig.frame_positions[:, a_pt]
