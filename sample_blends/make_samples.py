@@ -57,10 +57,11 @@ FPS = 120
 DURATION_S = 4.0
 RIG_NAME = "Mannequin"
 BODY_NAME = "Mannequin Body"
-#: Bones the authored actions key.  Everything else (hands, toes, heels, fingers, face) follows its parent.
+#: Bones the authored actions key (the hands at rest, so every mapped bone has keys).  Everything else
+#: (heels, fingers, face) follows its parent.
 SPINE = ("spine", "spine.001", "spine.002", "spine.003", "spine.004", "spine.005", "spine.006")
-KEYED = SPINE + tuple(f"{b}.{s}" for s in "LR" for b in ("shoulder", "upper_arm", "forearm", "thigh", "shin",
-                                                          "foot", "toe"))
+KEYED = SPINE + tuple(f"{b}.{s}" for s in "LR" for b in ("shoulder", "upper_arm", "forearm", "hand", "thigh",
+                                                          "shin", "foot", "toe"))
 BODY_COLOR = (0.72, 0.70, 0.66, 1.0)
 FACE_COLOR = (0.25, 0.25, 0.28, 1.0)
 GROUND_COLOR = (0.80, 0.80, 0.78, 1.0)
