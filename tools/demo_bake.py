@@ -90,5 +90,12 @@ def run_bake(obj: bpy.types.Object, scene: bpy.types.Scene, out: Path, size: tup
     render.clear_overlays()
     for m in meshes:
         m.color = saved[m.name]
-    strip = render.compose_strip(paths, out / "filmstrip.png")
+    # Crop each frame to the character (the camera frames the whole stage) before composing.
+    cropped = []
+    for path in paths:
+        img = render.read_png(path)
+        h, w = img.shape[:2]
+        cropped.append(render.write_png(path.with_name(path.stem + "_crop.png"),
+                                        img[int(0.12 * h):int(0.85 * h), int(0.28 * w):int(0.72 * w)]))
+    strip = render.compose_strip(cropped, out / "filmstrip.png")
     print(f"filmstrip (Fig. 1) of frames {picks}: {strip}")
