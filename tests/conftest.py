@@ -65,20 +65,43 @@ def import_clip(name: str):
     return obj
 
 
-@pytest.fixture(scope="module")
-def addon():
-    """The add-on registered as Blender would (its CLASSES, properties, handlers and hooks), and
-    unregistered afterwards if this module registered it."""
+def ensure_registered() -> bool:
+    """Register the add-on as Blender would (its CLASSES, properties, handlers and hooks) unless it is;
+    True if this call registered it."""
     import bpy
 
     import anticipation_addon
 
-    registered_here = not hasattr(bpy.types.Object, "anticipation_threat")
-    if registered_here:
-        anticipation_addon.register()
+    if hasattr(bpy.types.Object, "anticipation_threat"):
+        return False
+    anticipation_addon.register()
+    return True
+
+
+@pytest.fixture(scope="module")
+def addon():
+    """The add-on registered, and unregistered afterwards if this module registered it."""
+    import anticipation_addon
+
+    registered_here = ensure_registered()
     yield anticipation_addon
     if registered_here:
         anticipation_addon.unregister()
+
+
+def action_keys(action, obj) -> dict:
+    """(data path, index) -> every key's (frame, value) of ``action``'s F-Curves for ``obj``, float32 as
+    Blender stores them (to compare an action byte for byte before and after)."""
+    import numpy as np
+
+    from anticipation_addon import compat
+
+    out = {}
+    for fc in compat.fcurves_of(action, obj):
+        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        out[(fc.data_path, fc.array_index)] = co
+    return out
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from conftest import import_clip  # noqa: E402
+from conftest import action_keys, import_clip  # noqa: E402
 
 from anticipation_addon import compat  # noqa: E402
 from anticipation_addon.adapters.action_io import read_pose_channels  # noqa: E402
@@ -36,15 +36,6 @@ EYES = "eyesjapan_fighting-01-provocation-takiguchi"  # 30 fps, inches
 POSE_TOL = 1e-5   # of the character's height
 
 
-
-def _keys(action, obj) -> dict:
-    """Every key (frame, value) of every F-Curve of ``action`` for ``obj``, as Blender stores them."""
-    out = {}
-    for fc in compat.fcurves_of(action, obj):
-        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
-        fc.keyframe_points.foreach_get("co", co)
-        out[(fc.data_path, fc.array_index)] = co
-    return out
 
 
 def _assert_same_keys(a: dict, b: dict) -> None:
@@ -142,7 +133,7 @@ def test_bake_writes_a_new_action_and_leaves_the_original_byte_identical(addon):
     scene = bpy.context.scene
     original = arm.animation_data.action
     slot_before = _slot_id(arm)
-    keys_before = _keys(original, arm)
+    keys_before = action_keys(original, arm)
     frames_before = original.frame_range[:]
     fps = scene.render.fps / scene.render.fps_base
     thr = create_threat(arm, scene, frame=95, azimuth_deg=20.0, elevation_deg=5.0, speed=26.0, size=0.5,
@@ -162,7 +153,7 @@ def test_bake_writes_a_new_action_and_leaves_the_original_byte_identical(addon):
         assert arm.animation_data.action_slot is not None
         assert arm.animation_data.action_slot.identifier in {s.identifier for s in action.slots}
     # the original: same keys, byte for byte, same range, kept with a fake user
-    _assert_same_keys(keys_before, _keys(original, arm))
+    _assert_same_keys(keys_before, action_keys(original, arm))
     assert original.frame_range[:] == frames_before and original.use_fake_user
     if compat.HAS_SLOTTED_ACTIONS:
         assert slot_before in {s.identifier for s in original.slots}
@@ -233,7 +224,7 @@ def test_rebake_replaces_its_result_and_bakes_from_the_source(addon):
     original = arm.animation_data.action
     thr = create_threat(arm, scene, frame=95, startle=False, name="ball")
     first = bake_threat(thr, scene)
-    keys_first = _keys(first.action, arm)
+    keys_first = action_keys(first.action, arm)
     scene.frame_set(60)                      # anywhere: the path animation moves the Empty
     second = bake_threat(thr, scene)         # the active action is now the first result
     assert second.source == original
@@ -242,7 +233,7 @@ def test_rebake_replaces_its_result_and_bakes_from_the_source(addon):
     assert all(len(v) == 1 for v in _markers(scene, "ball").values())
     assert "startle" not in _markers(scene, "ball")
     for k, co in keys_first.items():           # same input, same result: not baked on top of the first
-        np.testing.assert_allclose(_keys(second.action, arm)[k], co, atol=1e-5, err_msg=str(k))
+        np.testing.assert_allclose(action_keys(second.action, arm)[k], co, atol=1e-5, err_msg=str(k))
 
     # re-aimed after the bake (at a frame where the path had moved it): the new aim is baked
     old = _world_location(thr, 95)
@@ -264,7 +255,7 @@ def test_clear_bake_gives_the_scene_back(addon):
     scene = bpy.context.scene
     original = arm.animation_data.action
     slot = _slot_id(arm)
-    keys = _keys(original, arm)
+    keys = action_keys(original, arm)
     thr = create_threat(arm, scene, frame=300, name="ball")
     collision = np.array(thr.matrix_world.translation, float)
     bake_threat(thr, scene)
@@ -278,7 +269,7 @@ def test_clear_bake_gives_the_scene_back(addon):
     assert out["removed"] == [f"{original.name}.ball"]
     assert arm.animation_data.action == original and _slot_id(arm) == slot
     assert not original.use_fake_user                       # as it was before the bake
-    _assert_same_keys(keys, _keys(original, arm))
+    _assert_same_keys(keys, action_keys(original, arm))
     assert not _results() and not _markers(scene, "ball")
     assert thr.animation_data is None or thr.animation_data.action is None
     assert not [a for a in bpy.data.actions if a.name.endswith(".path")]
@@ -320,13 +311,13 @@ def test_bad_input_changes_nothing(addon):
     arm = import_clip(CMU)
     scene = bpy.context.scene
     original = arm.animation_data.action
-    keys = _keys(original, arm)
+    keys = action_keys(original, arm)
     thr = create_threat(arm, scene, frame=40, name="early")
     with pytest.raises(BakeError, match=r"leaves only 0\.325 s after the clip's start .*\(TTC\) is 0\.500 s"):
         bake_threat(thr, scene)
     assert arm.animation_data.action == original and not original.use_fake_user and not _results()
     assert not _markers(scene, "early") and thr.animation_data is None
-    _assert_same_keys(keys, _keys(original, arm))
+    _assert_same_keys(keys, action_keys(original, arm))
     with pytest.raises(BakeError, match="outside the clip"):
         create_threat(arm, scene, frame=5000)
     with pytest.raises(BakeError, match="not a threat"):

@@ -18,7 +18,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from conftest import ROOT, clip_path, import_clip, reset_blender  # noqa: E402
+from conftest import ROOT, action_keys, clip_path, ensure_registered, import_clip, reset_blender  # noqa: E402
 
 from anticipation_addon import compat  # noqa: E402
 
@@ -27,26 +27,11 @@ EYES = "eyesjapan_fighting-01-provocation-takiguchi"  # 30 fps
 PHASES = ["recognize", "startle", "sustain", "impact", "return"]
 
 
-def _register() -> None:
-    import anticipation_addon
-
-    if not hasattr(bpy.types.Object, "anticipation_threat"):
-        anticipation_addon.register()
-
-
-def _keys(action, obj) -> dict:
-    out = {}
-    for fc in compat.fcurves_of(action, obj):
-        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
-        fc.keyframe_points.foreach_get("co", co)
-        out[(fc.data_path, fc.array_index)] = co
-    return out
-
 
 @pytest.fixture(scope="module")
 def blends(tmp_path_factory):
     """Test files: one clip, one clip with a threat 'ball', two armatures, no armature."""
-    _register()
+    ensure_registered()
     from anticipation_addon.adapters.bake import create_threat
 
     d = tmp_path_factory.mktemp("bake_cli")
@@ -95,17 +80,17 @@ def test_bake_a_threat_of_the_file_and_write_the_report(blends, tmp_path):
     assert "ball" in proc.stdout and "physics: off" in proc.stdout
 
     # the saved file: the original action kept byte for byte (with a fake user), the result active
-    _register()
+    ensure_registered()
     bpy.ops.wm.open_mainfile(filepath=str(blends["threat"]))
     arm = bpy.data.objects[CMU]
     name = arm.animation_data.action.name
-    before = _keys(arm.animation_data.action, arm)
+    before = action_keys(arm.animation_data.action, arm)
     bpy.ops.wm.open_mainfile(filepath=str(out))
     arm = bpy.data.objects[CMU]
     original = bpy.data.actions[name]
     assert arm.animation_data.action.name == f"{name}.ball" == t["action"]
     assert original.use_fake_user
-    after = _keys(original, arm)
+    after = action_keys(original, arm)
     assert before.keys() == after.keys()
     assert all(np.array_equal(before[k], after[k]) for k in before)
     marks = {m.name: m.frame for m in bpy.context.scene.timeline_markers}
@@ -136,7 +121,7 @@ def test_new_threats_are_aimed_relative_to_the_character_and_saved(blends, tmp_p
     fps = rep["threats"][1]["fps"]
     assert rep["threats"][1]["frames"]["recognize"] == round(400 - 0.4 * fps)
 
-    _register()
+    ensure_registered()
     from anticipation_addon.adapters.hooks import rig_facing
     from anticipation_addon.adapters.rig import rig_model
 

@@ -32,6 +32,7 @@ from .rules import Controls
 from .skeleton import PoseChannels
 from .threat import Threat
 from .timing import STARTLE_S
+from .vec import horizontal, unit
 
 #: Look-ahead of the paper: 10 frames at 120 Hz.
 LOOKAHEAD_S: float = 10.0 / 120.0
@@ -244,7 +245,7 @@ def threat_setup(threat: Threat, model: RigModel, rig: PointRig) -> ThreatSetup:
     facing, left = character_frame(rig.points_dict(state))
     facing, left = facing[0], left[0]
     travel = np.asarray(threat.direction, float)
-    from_dir = rules.unit(rules.horizontal(-travel))
+    from_dir = unit(horizontal(-travel))
     return ThreatSetup(
         travel=travel, collision=np.asarray(threat.collision_point, float),
         radius=float(threat.radius) / mpu, speed=float(threat.speed), size=float(threat.size),
@@ -412,7 +413,7 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
     max_h = CONTACT_HEIGHT_M / mpu
     poly = polygon_of(rig, state0, 0, ground, max_h)
     # COM_des: the look-ahead COM braced toward the threat, kept inside the support polygon.
-    toward = rules.unit(rules.horizontal(-setup.travel))
+    toward = unit(horizontal(-setup.travel))
     des = np.asarray(com_lookahead, float) + setup.brace * toward
     des[:2] = clamp_into_polygon(des[:2], poly, POLYGON_MARGIN_M / mpu)
     wrist_idx = {s: rig.role_point(f"wrist_{s}") for s in SIDES if active[s]}
@@ -462,7 +463,7 @@ def startle_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, thr
         r = joint if joint in rig.role_map else None
         if r is not None:
             steps.append((r, w * rec[joint]))
-    toward = rules.unit(rules.horizontal(-setup.travel))
+    toward = unit(horizontal(-setup.travel))
     phi = np.arctan2(np.cross(setup.facing, toward)[2], np.dot(setup.facing, toward))
     neck = _present(rig, "neck")
     steps.append((neck, rules.startle_head_turn(phi)["neck"]))

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .vec import horizontal
+
 #: World up (Section III-B: Z up).
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -27,15 +29,9 @@ UP = np.array([0.0, 0.0, 1.0])
 CUE_WEIGHTS: dict[str, float] = {"hips": 1.0, "shoulders": 0.7, "feet": 0.5}
 
 
-def _horizontal(v: np.ndarray) -> np.ndarray:
-    out = np.array(v, dtype=float, copy=True)
-    out[..., 2] = 0.0
-    return out
-
-
 def _cue(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit horizontal directions (F, 3) of ``v`` and their reliability (F,) in [0, 1]."""
-    h = _horizontal(v)
+    h = horizontal(v)
     n = np.linalg.norm(h, axis=-1)
     typical = float(np.median(np.linalg.norm(v, axis=-1)))
     rel = np.clip(n / typical, 0.0, 1.0) if typical > 0 else np.zeros_like(n)

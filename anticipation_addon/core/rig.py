@@ -32,6 +32,7 @@ from .contact import (
 from .frame import UP, character_frame
 from .roles import RoleMap
 from .skeleton import Skeleton
+from .vec import horizontal, unit
 
 #: Ankle joint height above the sole as a fraction of stature (Drillis & Contini 1966, as tabulated in
 #: D. A. Winter, "Biomechanics and Motor Control of Human Movement", Fig. 4.1: 0.039 H).
@@ -51,17 +52,6 @@ HAND_OVER_FOREARM = 0.32
 HEEL_HALF_WIDTH_M = 0.030
 BALL_HALF_WIDTH_M = 0.045
 HEEL_BACK_M = 0.030
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.divide(v, n, out=np.zeros_like(np.asarray(v, float)), where=n > 1e-12)
-
-
-def _horizontal(v: np.ndarray) -> np.ndarray:
-    out = np.array(v, dtype=float, copy=True)
-    out[..., 2] = 0.0
-    return out
 
 
 def rest_world(skel: Skeleton) -> np.ndarray:
@@ -190,9 +180,9 @@ def standing_score(world: np.ndarray, skel: Skeleton, role_map: RoleMap) -> np.n
     scores = []
     for s in SIDES:
         d = _joint(w, skel, role_map, f"ankle_{s}") - _joint(w, skel, role_map, f"hip_{s}")
-        scores.append(-_unit(d) @ UP)
+        scores.append(-unit(d) @ UP)
     d = _joint(w, skel, role_map, "head") - _joint(w, skel, role_map, "pelvis")
-    scores.append(_unit(d) @ UP)
+    scores.append(unit(d) @ UP)
     ankle_l, ankle_r = _joint(w, skel, role_map, "ankle_l"), _joint(w, skel, role_map, "ankle_r")
     leg = np.linalg.norm(ankle_l - _joint(w, skel, role_map, "hip_l"), axis=-1)
     level = np.abs(ankle_l[..., 2] - ankle_r[..., 2])
@@ -294,7 +284,7 @@ class RigModel:
                 d = np.mean(kids, axis=0) - wrist if kids else np.zeros(3)
                 if np.linalg.norm(d) < 0.15 * forearm:
                     d = wrist - _joint(pose, skel, rm, f"elbow_{s}")
-                end = wrist + _unit(d) * HAND_OVER_FOREARM * forearm
+                end = wrist + unit(d) * HAND_OVER_FOREARM * forearm
             attach(f"hand_{s}", wb, end)
         # Feet.
         pts = {r: _joint(pose, skel, rm, r) for r in ("hip_l", "hip_r", "shoulder_l", "shoulder_r")}
@@ -317,9 +307,9 @@ class RigModel:
         ankle = pose[ab, :3, 3]
         ball_raw = pose[tb, :3, 3] if tb is not None else _tail(pose, skel, ab)
         v = ball_raw - ankle
-        vh = _horizontal(v)
+        vh = horizontal(v)
         if np.linalg.norm(vh) >= max(0.35 * np.linalg.norm(v), 0.02 * h):
-            forward = _unit(vh)
+            forward = unit(vh)
             ball_xy = ball_raw.copy()
         else:  # no usable ankle-to-ball bone (the ankle's tail points down): use the body's facing
             forward = np.asarray(facing, float)

@@ -35,6 +35,7 @@ from .rig import RigModel
 from .rotations import normalise_quaternions, quaternion_multiply
 from .skeleton import PoseChannels
 from .timing import STARTLE_RANGE_S, Timing, ease
+from .vec import unit
 
 #: Balance keeps COM_des this far (m) inside the frame's support polygon (the key poses, already
 #: balanced with a larger margin, are left as they are).
@@ -43,10 +44,6 @@ SYNTH_MARGIN_M: float = 0.005
 EDGE_S: float = 0.1
 #: A foot point counts as on the ground within this height (m) of the floor.
 CONTACT_HEIGHT_M: float = 0.03
-
-
-def _unit3(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
 
 
 def _slerp_dirs(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -298,7 +295,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
             offs = {}
             for n, r in rigs.items():
                 root, mid, end = (r.positions[r.role_point(f"{j}_{s}")] for j in chain)
-                axis = _unit3(end - root)
+                axis = unit(end - root)
                 o = (mid - root) - np.dot(mid - root, axis) * axis
                 offs[n] = o / max(np.linalg.norm(o), 1e-12)
             st = np.stack([offs[a] for a in ends_of[:-1]])

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .vec import horizontal, unit
+
 #: Standard gravity (m/s^2), acting along world -Z.
 GRAVITY: float = 9.81
 GRAVITY_VECTOR: np.ndarray = np.array([0.0, 0.0, -GRAVITY])
@@ -157,13 +159,6 @@ def travel_basis(direction: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
-    """``v`` divided by its norm (along the last axis); zero where the norm is below ``eps``."""
-    v = np.asarray(v, float)
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.where(n > eps, v / np.maximum(n, eps), 0.0)
-
-
 def aim_direction(azimuth_deg: float, elevation_deg: float, facing: np.ndarray,
                   left: np.ndarray) -> np.ndarray:
     """The unit direction the threat **comes from** (from the target toward the threat), world frame.
@@ -174,7 +169,7 @@ def aim_direction(azimuth_deg: float, elevation_deg: float, facing: np.ndarray,
     ``facing`` and ``left`` are the character's horizontal unit axes in world coordinates; they are
     re-orthonormalised about world up.
     """
-    f = unit(_horizontal(facing))
+    f = unit(horizontal(facing))
     if np.linalg.norm(f) == 0.0:
         raise ValueError("the character's facing is vertical or zero: cannot aim relative to it")
     lft = np.cross(UP, f)
@@ -187,7 +182,7 @@ def aim_direction(azimuth_deg: float, elevation_deg: float, facing: np.ndarray,
 
 def aim_angles(from_direction: np.ndarray, facing: np.ndarray, left: np.ndarray) -> tuple[float, float]:
     """The inverse of :func:`aim_direction`: (azimuth, elevation) in degrees of a from-direction."""
-    f = unit(_horizontal(facing))
+    f = unit(horizontal(facing))
     lft = np.cross(UP, f)
     if np.dot(lft, np.asarray(left, float)) < 0.0:
         lft = -lft
@@ -223,12 +218,6 @@ def head_centre(head: np.ndarray, tail: np.ndarray, metres_per_unit: float,
     if np.linalg.norm(axis) == 0.0:
         axis = UP
     return head + axis * (0.5 * HEAD_HEIGHT_FRACTION * character_height / metres_per_unit)
-
-
-def _horizontal(v: np.ndarray) -> np.ndarray:
-    out = np.array(v, float, copy=True)
-    out[..., 2] = 0.0
-    return out
 
 
 @dataclass
