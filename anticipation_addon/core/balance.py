@@ -48,7 +48,6 @@ BOUND_WEIGHT: float = 100.0
 #: move the wrists or the torso, so without it they would be free directions of Eq. (1) and BFGS would
 #: wander along them; with it the search is well posed and converges in a few iterations.
 CONTROL_WEIGHT: float = 0.05
-N_DOF: int = 10
 #: The search stops when one BFGS iteration lowers Eq. (1) by less than this fraction of its value.
 FTOL: float = 3e-3
 

@@ -30,8 +30,6 @@ from .roles import RoleMap
 from .skeleton import PoseChannels, Skeleton
 from .vec import affine_inverse, cross3, inverse3
 
-#: Torso joints in the order the rules apply them (root first: each rotation acts on the last one's result).
-TORSO_ORDER: tuple[str, ...] = ("pelvis", "waist", "back", "neck", "head", "clavicle_l", "clavicle_r")
 SIDES: tuple[str, ...] = ("l", "r")
 
 
