@@ -40,9 +40,11 @@ _PLATFORM_HINTS = {"linux-x64": ("linux", "x86_64"), "windows-x64": ("win", "amd
 
 
 def _wheels_for(platform: str) -> set[str]:
+    """The manifest wheels a platform's zip holds: its own binary ones and every pure-Python one."""
     system, machine = _PLATFORM_HINTS[platform]
     return {Path(w).name for w in MANIFEST["wheels"]
-            if system in _wheel_platform_tags(w) and machine in _wheel_platform_tags(w)}
+            if (system in _wheel_platform_tags(w) and machine in _wheel_platform_tags(w))
+            or _wheel_platform_tags(w) == "any"}
 
 
 def _run_build(*args: str, output_dir: Path) -> subprocess.CompletedProcess:
@@ -75,9 +77,11 @@ def test_manifest_declares_the_supported_range_and_platforms():
     assert set(MANIFEST["platforms"]) == {"linux-x64", "windows-x64", "macos-x64", "macos-arm64"}
     for platform in MANIFEST["platforms"]:
         wheels = _wheels_for(platform)
-        assert len(wheels) == 1, f"{platform}: expected one scipy wheel, got {wheels}"
-        (name,) = wheels
-        assert name.startswith("scipy-") and "-cp311-cp311-" in name, name  # Blender 4.2-5.0: Python 3.11
+        scipy = [w for w in wheels if w.startswith("scipy-")]
+        assert len(scipy) == 1, f"{platform}: expected one scipy wheel, got {wheels}"
+        assert "-cp311-cp311-" in scipy[0], scipy[0]  # Blender 4.2-5.0: Python 3.11
+        # threadpoolctl (pure Python) in every zip: the core's single-BLAS-thread guard (core/threads.py).
+        assert [w for w in wheels if w.startswith("threadpoolctl-") and w.endswith("-py3-none-any.whl")], wheels
     assert not [w for w in MANIFEST["wheels"] if Path(w).name.startswith("numpy-")], "Blender ships numpy"
 
 

@@ -22,6 +22,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MANIFEST = ROOT / "blender_manifest.toml"
+#: The Python of Blender 4.2 to 5.0, for pure-Python (``py3-none-any``) wheels.
+BLENDER_PYTHON = "3.11"
 
 
 class FetchError(Exception):
@@ -42,7 +44,10 @@ class WheelSpec:
 
     @property
     def python_version(self) -> str:
-        """``cp311`` -> ``3.11`` (what ``pip download --python-version`` takes)."""
+        """``cp311`` -> ``3.11`` (what ``pip download --python-version`` takes); a pure ``py3`` wheel is
+        fetched for Blender's Python, :data:`BLENDER_PYTHON`."""
+        if self.python_tag.split(".")[0] == "py3":
+            return BLENDER_PYTHON
         m = re.fullmatch(r"(?:cp|py)(\d)(\d+)", self.python_tag.split(".")[0])
         if m is None:
             raise FetchError(f"cannot read a Python version from tag {self.python_tag!r} of {self.filename}")

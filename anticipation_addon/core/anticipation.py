@@ -22,14 +22,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import body, rules
-from .balance import PELVIS_SCALE_M, BalanceResult, Targets, balance, residuals
+from .balance import PELVIS_SCALE_M, BalanceResult, Targets, balance, rule_residuals
 from .contact import HEIGHT_TOL_M, support_margin, support_polygon
 from .fk import world_matrices
 from .frame import character_frame
 from .pose import SIDES, PointRig, PoseState, rotvec_matrices
 from .rig import RigModel
+from .rulerig import RuleRig
 from .rules import Controls
 from .skeleton import PoseChannels
+from .threads import single_blas_thread
 from .threat import Threat
 from .timing import STARTLE_S
 from .vec import horizontal, unit
@@ -55,10 +57,28 @@ def lookahead_frames(fps: float, seconds: float = LOOKAHEAD_S) -> int:
 # Points of one frame
 
 
+#: How many frames' point rigs a model keeps (live preview re-solves one frame while the threat moves).
+POINT_RIG_CACHE: int = 8
+
+
 def point_rig(model: RigModel, world: np.ndarray) -> PointRig:
-    """A :class:`PointRig` of one frame's world matrices (B, 4, 4): joints, body points and foot points."""
-    world = np.asarray(world, float)
-    return PointRig(model.skeleton, model.role_map, world, model.point_rig_attachments(world))
+    """A :class:`PointRig` of one frame's world matrices (B, 4, 4): joints, body points and foot points.
+
+    The rig of a frame is built once and kept on the model (the last :data:`POINT_RIG_CACHE` frames), so
+    re-solving the same frame for a moved threat does not rebuild it; its arrays are read-only.
+    """
+    world = np.ascontiguousarray(world, float)
+    cache = model.__dict__.setdefault("_point_rigs", {})
+    key = world.tobytes()
+    rig = cache.pop(key, None)
+    if rig is None:
+        rig = PointRig(model.skeleton, model.role_map, world, model.point_rig_attachments(world))
+        for arr in (rig.frame_positions, rig.worlds):
+            arr.flags.writeable = False
+        while len(cache) >= POINT_RIG_CACHE:
+            cache.pop(next(iter(cache)))
+    cache[key] = rig   # most recent last
+    return rig
 
 
 def foot_point_indices(rig: PointRig) -> dict[str, np.ndarray]:
@@ -123,12 +143,17 @@ def com_weights(rig: PointRig, model: RigModel) -> np.ndarray:
     return w
 
 
-def com_of(rig: PointRig, model: RigModel, state: PoseState) -> np.ndarray:
-    """(K, 3) whole-body COM of a batch of candidate poses (de Leva segments, Section IV)."""
+def rig_com_weights(rig: PointRig, model: RigModel) -> np.ndarray:
+    """:func:`com_weights` of ``rig``, computed once per rig."""
     weights = getattr(rig, "_com_weights", None)
     if weights is None:
         weights = rig._com_weights = com_weights(rig, model)
-    return np.einsum("n,knj->kj", weights, state.points)
+    return weights
+
+
+def com_of(rig: PointRig, model: RigModel, state: PoseState) -> np.ndarray:
+    """(K, 3) whole-body COM of a batch of candidate poses (de Leva segments, Section IV)."""
+    return np.einsum("n,knj->kj", rig_com_weights(rig, model), state.points)
 
 
 def polygon_of(rig: PointRig, state: PoseState, i: int, ground: float, max_height: float) -> np.ndarray:
@@ -241,9 +266,12 @@ def inside_body(model: RigModel, world: np.ndarray, point: np.ndarray) -> str | 
 def threat_setup(threat: Threat, model: RigModel, rig: PointRig) -> ThreatSetup:
     """The rules' view of ``threat`` on the frame of ``rig`` (the origination pose)."""
     mpu = model.metres_per_unit
-    state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
-    facing, left = character_frame(rig.points_dict(state))
-    facing, left = facing[0], left[0]
+    frame = getattr(rig, "_frame", None)
+    if frame is None:
+        state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
+        facing, left = character_frame(rig.points_dict(state))
+        frame = rig._frame = (facing[0], left[0])
+    facing, left = frame
     travel = np.asarray(threat.direction, float)
     from_dir = unit(horizontal(-travel))
     return ThreatSetup(
@@ -357,7 +385,7 @@ def rules_pose(rig: PointRig, model: RigModel, setup: ThreatSetup, x: np.ndarray
 class SustainedResult:
     """The sustained pose (Sections III-C and IV) and how the balance search got there."""
 
-    rules_pose: PoseChannels            # the rules' pose before balance (Fig. 2, yellow)
+    rules_state: _RulePose              # the rules' pose before balance, evaluated when asked for
     pose: PoseChannels                  # the balanced sustained pose (Fig. 2, orange)
     controls_before: dict[str, float]
     controls_after: dict[str, float]
@@ -373,7 +401,16 @@ class SustainedResult:
     region: str
     from_behind: bool
     points: dict[str, np.ndarray] = field(default_factory=dict)   # balanced pose's named points (3,)
-    rule_points: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def rules_pose(self) -> PoseChannels:
+        """The rules' pose before balance (Fig. 2, yellow)."""
+        return self.rules_state.get()[0]
+
+    @property
+    def rule_points(self) -> dict[str, np.ndarray]:
+        """The rules' pose's named points (3,)."""
+        return self.rules_state.get()[1]
 
     def report(self, metres_per_unit: float) -> dict:
         """A JSON-ready summary (metres, degrees-free control terms, iterations, errors)."""
@@ -391,6 +428,7 @@ class SustainedResult:
         }
 
 
+@single_blas_thread
 def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat,
                    com_lookahead: np.ndarray, ground: float) -> SustainedResult:
     """The balanced sustained pose for ``threat`` from the origination pose (Sections III-C and IV).
@@ -408,46 +446,66 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
     setup = threat_setup(threat, model, rig)
     c0 = rules.initial_controls(setup.speed, setup.size, from_behind=setup.from_behind)
     x0 = np.concatenate([np.zeros(3), c0.as_array()])
-    state0, active = rules_pose(rig, model, setup, x0)
-    com0 = com_of(rig, model, state0)[0]
+    torso_bones = [rig.skel.index(rig.role_map[r][0]) for r in TORSO_ROLES if r in rig.role_map]
+    # The search evaluates the rule pose on rigid groups (the same pose as rules_pose, far cheaper).
+    fast = RuleRig(rig, setup, rig_com_weights(rig, model), lambda role: _present(rig, role), torso_bones,
+                   mpu)
     max_h = CONTACT_HEIGHT_M / mpu
-    poly = polygon_of(rig, state0, 0, ground, max_h)
+    feet_idx = np.concatenate([foot_point_indices(rig)[s] for s in SIDES])
+    base_state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
+    poly = polygon_of(rig, base_state, 0, ground, max_h)   # the feet stay where they are
     # COM_des: the look-ahead COM braced toward the threat, kept inside the support polygon.
     toward = unit(horizontal(-setup.travel))
     des = np.asarray(com_lookahead, float) + setup.brace * toward
     des[:2] = clamp_into_polygon(des[:2], poly, POLYGON_MARGIN_M / mpu)
-    wrist_idx = {s: rig.role_point(f"wrist_{s}") for s in SIDES if active[s]}
-    torso_bones = [rig.skel.index(rig.role_map[r][0]) for r in TORSO_ROLES if r in rig.role_map]
-    torso_slots = np.array([rig.slot[b] for b in torso_bones], int)
-    feet_idx = np.concatenate([foot_point_indices(rig)[s] for s in SIDES])
-    pelvis_idx = rig.role_point("pelvis")
-    targets = Targets(com_des=des, wrists={s: state0.points[0, i] for s, i in wrist_idx.items()},
-                      torso=state0.deltas[0, torso_slots], pelvis_z=float(state0.points[0, pelvis_idx, 2]),
-                      feet=rig.positions[feet_idx])
-
-    tracked = np.arange(len(torso_slots))  # the search keeps only the torso's rotation deltas
+    first: dict = {}
 
     def evaluate(xs: np.ndarray) -> dict[str, np.ndarray]:
-        st, _ = rules_pose(rig, model, setup, xs, active, track=torso_slots)
-        com = com_of(rig, model, st)
-        return residuals(st, com, targets, wrist_idx, tracked, pelvis_idx, feet_idx, mpu)
+        pose = fast.evaluate(xs)
+        if not first:
+            # The search's first batch starts with the rule pose itself (x0): what Eq. (1) holds on to.
+            first["pose"] = pose
+            first["targets"] = Targets(com_des=des, wrists={s: w[0] for s, w in pose.wrists.items()},
+                                       torso=pose.torso[0], pelvis_z=float(pose.pelvis_z[0]),
+                                       feet=rig.positions[feet_idx])
+        return rule_residuals(pose, first["targets"], mpu)
 
     result = balance(evaluate, x0)
-    state1, _ = rules_pose(rig, model, setup, result.x[None], active)
+    active = first["pose"].active
+    com0 = first["pose"].com[0]
+    state1 = fast.state(result.x[None])
     com1 = com_of(rig, model, state1)[0]
     c1 = Controls.from_array(result.x[3:]).clipped()
+    lazy = _RulePose(rig, model, setup, x0, active, channels)
     return SustainedResult(
-        rules_pose=rig.to_channels(state0, channels), pose=rig.to_channels(state1, channels),
+        rules_state=lazy, pose=rig.to_channels(state1, channels),
         controls_before=c0.as_dict(), controls_after=c1.as_dict(),
         pelvis_offset_m=result.x[:3] * PELVIS_SCALE_M,
         com_before=com0, com_after=com1, com_des=des,
         margin_before_m=support_margin(com0[:2], poly) * mpu,
-        margin_after_m=support_margin(com1[:2], polygon_of(rig, state1, 0, ground, max_h)) * mpu,
+        margin_after_m=support_margin(com1[:2], poly) * mpu,   # the feet have not moved (to 1e-12)
         polygon=poly, balance=result, blocking=active, region=setup.region, from_behind=setup.from_behind,
-        points=rig.points_dict(state1, 0), rule_points=rig.points_dict(state0, 0),
+        points=rig.points_dict(state1, 0),
     )
 
 
+class _RulePose:
+    """The rules' pose before balance, evaluated on the point rig when first asked for (figures, reports)."""
+
+    def __init__(self, rig: PointRig, model: RigModel, setup: ThreatSetup, x0: np.ndarray,
+                 active: dict[str, bool], channels: PoseChannels) -> None:
+        self.args = (rig, model, setup, x0, active, channels)
+        self.value: tuple[PoseChannels, dict[str, np.ndarray]] | None = None
+
+    def get(self) -> tuple[PoseChannels, dict[str, np.ndarray]]:
+        if self.value is None:
+            rig, model, setup, x0, active, channels = self.args
+            state0, _ = rules_pose(rig, model, setup, x0, active)
+            self.value = rig.to_channels(state0, channels), rig.points_dict(state0, 0)
+        return self.value
+
+
+@single_blas_thread
 def startle_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat) -> PoseChannels:
     """The startle pose (Section III-D) on a look-ahead mocap frame (``world``, ``channels``).
 
@@ -536,6 +594,7 @@ def frame_channels(pose: PoseChannels, i: int) -> PoseChannels:
                         pose.rotation[i:i + 1].copy(), pose.scale[i:i + 1].copy())
 
 
+@single_blas_thread
 def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: float, threat: Threat,
                planted: dict[str, np.ndarray], ground: float, startle_delay_s: float = STARTLE_S
                ) -> AnticipationPoses:

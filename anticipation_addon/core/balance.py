@@ -19,10 +19,13 @@ Choices the paper leaves open, stated here:
   displacements in metres (zero while the leg IK reaches).
 * Weights (:data:`WEIGHTS`) make one centimetre of balance error cost as much as about three of hand
   displacement; control terms outside 0..1 are penalised.
-* The gradient is a central difference evaluated for all ten coordinates in one batch (the pose model
-  is vectorised, so 21 candidates cost about as much as one), and scipy's BFGS does the rest, started
-  from the Gauss-Newton estimate of the Hessian and stopped when an iteration gains less than
-  :data:`FTOL` of the objective (besides BFGS's own gradient tolerance).
+* The gradient is a forward difference evaluated for all ten coordinates in one batch (the pose model
+  is vectorised, so 11 candidates cost about as much as one).  One Gauss-Newton step from the rule
+  pose comes first, then scipy's L-BFGS-B (BFGS with the control terms' 0..1 bounds) on coordinates
+  scaled by the Gauss-Newton Hessian's diagonal, stopped when an iteration gains less than
+  :data:`FTOL` of the objective (besides its own gradient tolerance).  The bounds replace a penalty
+  whose kink made plain BFGS crawl along a bound for 15-35 evaluations on large threats; the median
+  is now 7 evaluations.
 * The legs are kept in reach (the body is lowered where a leg could not reach its fixed ankle), so
   the feet do not move at all; ``err_footPos`` stays as a guard.
 """
@@ -42,7 +45,7 @@ WEIGHTS: dict[str, float] = {"bal": 100.0, "handPos": 10.0, "torsoOrient": 1.0, 
                              "footPos": 1000.0}
 #: Pelvis offsets are optimised in units of this many metres (keeps the problem well scaled).
 PELVIS_SCALE_M: float = 0.1
-#: Penalty weight for control terms leaving 0..1.
+#: Penalty weight for control terms leaving 0..1 (a guard: the search keeps them in bounds).
 BOUND_WEIGHT: float = 100.0
 #: Weight of a small pull of the control terms toward the rules' values.  Recoil and swivel barely
 #: move the wrists or the torso, so without it they would be free directions of Eq. (1) and BFGS would
@@ -76,6 +79,16 @@ class BalanceResult:
     errors_after: dict[str, float] = field(default_factory=dict)
 
 
+def _torso_residual(torso: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """(K, 3T) twice the vector part of each torso bone's rotation ``deltas`` (K, T, 3, 3) relative to the
+    rule pose's ``torso`` (T, 3, 3): its squared norm is ``3 - trace``, about the squared angle."""
+    rel = np.einsum("tji,ktjl->ktil", torso, deltas)
+    w = 0.5 * np.sqrt(np.maximum(1.0 + np.trace(rel, axis1=2, axis2=3), 1e-12))
+    vec = np.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
+                    rel[..., 1, 0] - rel[..., 0, 1]], axis=-1) / (2.0 * w[..., None])
+    return vec.reshape(len(deltas), -1)
+
+
 def residuals(state: PoseState, com: np.ndarray, targets: Targets, wrist_idx: dict[str, int],
               torso_slots: np.ndarray, pelvis_idx: int, feet_idx: np.ndarray,
               metres_per_unit: float) -> dict[str, np.ndarray]:
@@ -90,14 +103,28 @@ def residuals(state: PoseState, com: np.ndarray, targets: Targets, wrist_idx: di
     k = len(pts)
     bal = (com[:, :2] - targets.com_des[None, :2]) * mpu
     hand = [(pts[:, i] - targets.wrists[side][None]) * mpu for side, i in wrist_idx.items()]
-    rel = np.einsum("tji,ktjl->ktil", targets.torso, state.deltas[:, torso_slots])
-    w = 0.5 * np.sqrt(np.maximum(1.0 + np.trace(rel, axis1=2, axis2=3), 1e-12))
-    vec = np.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
-                    rel[..., 1, 0] - rel[..., 0, 1]], axis=-1) / (2.0 * w[..., None])
     pel = ((pts[:, pelvis_idx, 2] - targets.pelvis_z) * mpu)[:, None]
     foot = ((pts[:, feet_idx] - targets.feet[None]) * mpu).reshape(k, -1)
     return {"bal": bal, "handPos": np.concatenate(hand, axis=1) if hand else np.zeros((k, 0)),
-            "torsoOrient": vec.reshape(k, -1), "pelvisHt": pel, "footPos": foot}
+            "torsoOrient": _torso_residual(targets.torso, state.deltas[:, torso_slots]), "pelvisHt": pel,
+            "footPos": foot}
+
+
+def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, np.ndarray]:
+    """:func:`residuals` of a :class:`.rulerig.RulePose` (the balance search's pose model).
+
+    The feet move rigidly with their ankles, so each foot's contact points share one offset: its
+    residual is that offset times the square root of the number of points (the same sum of squares and
+    the same Gauss-Newton Hessian as one residual per point).
+    """
+    mpu = metres_per_unit
+    k = len(pose.com)
+    bal = (pose.com[:, :2] - targets.com_des[None, :2]) * mpu
+    hand = [(w - targets.wrists[side][None]) * mpu for side, w in pose.wrists.items()]
+    pel = ((pose.pelvis_z - targets.pelvis_z) * mpu)[:, None]
+    foot = (pose.feet * (np.sqrt(pose.feet_count)[None, :, None] * mpu)).reshape(k, -1)
+    return {"bal": bal, "handPos": np.concatenate(hand, axis=1) if hand else np.zeros((k, 0)),
+            "torsoOrient": _torso_residual(targets.torso, pose.torso), "pelvisHt": pel, "footPos": foot}
 
 
 def _stack(res: dict[str, np.ndarray], controls: np.ndarray, controls0: np.ndarray) -> np.ndarray:
@@ -115,13 +142,23 @@ def _terms(res: dict[str, np.ndarray]) -> dict[str, float]:
 
 def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndarray,
             max_iter: int = 40, gtol: float = 1e-5, eps: float = 1e-5) -> BalanceResult:
-    """Minimise Eq. (1) with scipy's BFGS from the rule pose ``x0`` (Section IV).
+    """Minimise Eq. (1) with scipy's bound-constrained BFGS (L-BFGS-B) from the rule pose ``x0`` (Section IV).
 
     ``evaluate(X)`` takes (K, 10) candidates (pelvis offset in units of :data:`PELVIS_SCALE_M`
     metres, then the seven control terms) and returns the residuals of each term (:func:`residuals`).
-    The gradient is a central difference of all ten coordinates in one batch.  BFGS starts from the
-    Gauss-Newton estimate ``2 J^T J`` of the Hessian at the rule pose (the objective is a sum of
-    squares, and the same batch gives ``J``), which is what lets it converge in a few iterations.
+    The gradient is a forward difference of all ten coordinates in one batch (step ``eps``), which also
+    gives the Jacobian ``J`` of the residuals at the rule pose.  From it:
+
+    * one Gauss-Newton step (``-(J^T J)^-1 J^T r``, the control terms clipped to 0..1) is tried first
+      and kept when it lowers Eq. (1) (the objective is a sum of squares, so this is most of the way
+      for the small corrections a rule pose usually needs);
+    * the coordinates are scaled by the square roots of the Gauss-Newton Hessian's diagonal, so that
+      BFGS's first steps are of the right size in every direction;
+    * the control terms are kept in 0..1 by L-BFGS-B's bounds rather than by a penalty: the optimum
+      often sits on a bound (an arm at the end of its reach), where a penalty's kink would make BFGS
+      crawl along it.
+
+    The search stops when an iteration gains less than :data:`FTOL` of Eq. (1).
     """
     x0 = np.asarray(x0, float)
     n = len(x0)
@@ -132,7 +169,7 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     seen: dict[bytes, dict[str, np.ndarray]] = {}  # the terms at each centre evaluated, to reuse
 
     def batch(x: np.ndarray) -> np.ndarray:
-        xs = np.vstack([x[None], x[None] + steps, x[None] - steps])
+        xs = np.vstack([x[None], x[None] + steps])
         count["evals"] += 1
         terms = evaluate(xs)
         seen[np.asarray(x, float).tobytes()] = {k: v[:1] for k, v in terms.items()}
@@ -142,42 +179,70 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
         hit = seen.get(np.asarray(x, float).tobytes())
         return _terms(hit if hit is not None else evaluate(np.asarray(x, float)[None]))
 
-    def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
-        r = batch(x)
-        tot = np.sum(r * r, axis=1)
-        return float(tot[0]), (tot[1:n + 1] - tot[n + 1:]) / (2.0 * eps)
-
     r0 = batch(x0)
-    jac = ((r0[1:n + 1] - r0[n + 1:]) / (2.0 * eps)).T     # (R, n)
-    evals, evecs = np.linalg.eigh(2.0 * jac.T @ jac)
+    f0 = float(np.sum(r0[0] ** 2))
+    jac = ((r0[1:n + 1] - r0[:1]) / eps).T     # (R, n)
+    hess = jac.T @ jac
+    evals, evecs = np.linalg.eigh(hess)
     evals = np.maximum(evals, 1e-6 * max(float(evals.max()), 1e-12))
-    hess_inv = (evecs / evals) @ evecs.T
     before = terms_at(x0)
-    last = {"f": float(np.sum(r0[0] ** 2)), "stalled": False}
+    # Gauss-Newton's step from the rule pose.
+    start = x0 - (evecs / evals) @ evecs.T @ (jac.T @ r0[0])
+    start[3:] = np.clip(start[3:], 0.0, 1.0)
+    first = {"x": x0, "r": r0, "f": f0}
+    r_gn = batch(start)
+    f_gn = float(np.sum(r_gn[0] ** 2))
+    if f_gn < f0:
+        first = {"x": start, "r": r_gn, "f": f_gn}
+    scale = np.sqrt(np.maximum(np.diag(hess), 1e-6 * max(float(np.diag(hess).max()), 1e-12)))
+    cache = {first["x"].tobytes(): first["r"]}
+
+    def fun(y: np.ndarray) -> tuple[float, np.ndarray]:
+        x = y / scale
+        r = cache.pop(x.tobytes(), None)
+        if r is None:
+            r = batch(x)
+        tot = np.sum(r * r, axis=1)
+        return float(tot[0]), (tot[1:n + 1] - tot[0]) / eps / scale
+
+    last = {"f": first["f"], "stalled": False}
 
     def stop_when_flat(intermediate_result) -> None:
-        # BFGS has no tolerance on the objective; stop once an iteration gains less than FTOL of it.
+        # Stop once an iteration gains less than FTOL of Eq. (1) (a relative tolerance: L-BFGS-B's own
+        # ftol is absolute below 1).
         f = float(intermediate_result.fun)
         if last["f"] - f <= FTOL * max(f, 1e-12):
             last["stalled"] = True
             raise StopIteration
         last["f"] = f
 
-    res = minimize(fun, x0, jac=True, method="BFGS", callback=stop_when_flat,
-                   options={"maxiter": max_iter, "gtol": gtol, "hess_inv0": 0.5 * (hess_inv + hess_inv.T)})
-    after = terms_at(res.x)
-    # BFGS's "precision loss" (status 2): the line search found no lower Eq. (1) along the search
-    # direction.  The objective has kinks (legs at full stretch, arms at the end of their reach) where
-    # the optimum often sits, so the gradient need not vanish there; when that last attempt gained
-    # nothing measurable this is the optimum the search can reach.
-    precision = (int(getattr(res, "status", 0)) == 2
-                 and last["f"] - float(res.fun) <= FTOL * max(abs(float(res.fun)), 1e-12))
+    bounds = [(None, None)] * 3 + [(0.0, s) for s in scale[3:]]
+    x, nit = first["x"], 1
+    for _attempt in range(3):
+        res = minimize(fun, x * scale, jac=True, method="L-BFGS-B", bounds=bounds, callback=stop_when_flat,
+                       options={"maxiter": max_iter, "gtol": gtol, "ftol": 1e-12})
+        nit += int(res.nit)
+        if float(res.fun) <= first["f"]:   # never worse than where the search started
+            x = res.x / scale
+        # An abnormal end of the line search (status 2): no lower Eq. (1) along the search direction.
+        # The objective has kinks (legs at full stretch, an arm at the end of its reach, a control term
+        # on its bound) where the optimum often sits, so the gradient need not vanish there.  When the
+        # line search still gained something, the search starts again from there (a fresh BFGS memory).
+        if (int(getattr(res, "status", 0)) == 2 and not last["stalled"]
+                and last["f"] - float(res.fun) > FTOL * max(abs(float(res.fun)), 1e-12)):
+            last["f"] = float(res.fun)
+            continue
+        break
+    after = terms_at(x)
+    # When the last attempt gained nothing measurable, the kink is the optimum the search can reach.
+    kink = (int(getattr(res, "status", 0)) == 2
+            and last["f"] - float(res.fun) <= FTOL * max(abs(float(res.fun)), 1e-12))
     if last["stalled"]:
         message = f"converged: an iteration improved Eq. (1) by less than {FTOL:g} of its value"
-    elif precision:
+    elif kink:
         message = "converged: the line search found no lower value (a kink of Eq. (1))"
     else:
         message = str(res.message)
-    return BalanceResult(x=res.x, iterations=int(res.nit), evaluations=count["evals"],
-                         success=bool(res.success) or last["stalled"] or precision or res.fun < 1e-10,
+    return BalanceResult(x=x, iterations=nit, evaluations=count["evals"],
+                         success=bool(res.success) or last["stalled"] or kink or float(res.fun) < 1e-10,
                          message=message, errors_before=before, errors_after=after)

@@ -419,9 +419,8 @@ class RigModel:
         planted = planted_feet(fp, fps, self.metres_per_unit, ground, **planted_kw)
         tol = planted_kw.get("height_tol_m", HEIGHT_TOL_M)
         contact_height = 2.0 * tol / self.metres_per_unit
-        margin = support_margins(com[:, :2], fp, planted, ground, contact_height)
         return Support(com=com, ground=float(ground), planted=planted, foot_points=fp,
-                       margin_m=margin * self.metres_per_unit, contact_height=contact_height)
+                       contact_height=contact_height, metres_per_unit=self.metres_per_unit)
 
 
 @dataclass
@@ -434,7 +433,8 @@ class Support:
         planted: side -> (F,) bool.
         foot_points: side -> (F, K, 3) world contact points.
         margin_m: (F,) signed margin of the ground-projected COM to the support polygon, metres
-            (> 0 inside); NaN where no foot is planted.
+            (> 0 inside); NaN where no foot is planted.  Computed when first read (a convex hull per
+            frame: most callers, the bake among them, never need it).
         contact_height: points of a planted foot higher than this above the floor (units) do not count
             in the polygon (a lifted heel).
     """
@@ -443,8 +443,17 @@ class Support:
     ground: float
     planted: dict[str, np.ndarray]
     foot_points: dict[str, np.ndarray]
-    margin_m: np.ndarray
     contact_height: float
+    metres_per_unit: float = 1.0
+    _margin: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def margin_m(self) -> np.ndarray:
+        if self._margin is None:
+            m = support_margins(self.com[:, :2], self.foot_points, self.planted, self.ground,
+                                self.contact_height)
+            self._margin = m * self.metres_per_unit
+        return self._margin
 
     def polygon(self, frame: int) -> np.ndarray:
         """(N, 2) the support polygon on ``frame`` (CCW), Blender units."""

@@ -122,6 +122,32 @@ def initial_controls(speed: float, size: float, from_behind: bool = False,
     return Controls(lean=lean, turn=s, recoil=s, reach_l=far, reach_r=far, swivel_l=far, swivel_r=far)
 
 
+def lean_angles(lean: np.ndarray | float, region: str = "head",
+                region_blend: float | None = None) -> dict[str, np.ndarray]:
+    """Lean Away's joint angles (Section III-C-1), radians about the lean axis (see :func:`lean_away`).
+
+    Returns joint -> (K,) angle for pelvis, waist, back (the 30/20/50% split of ``lean * 50 deg``, each
+    within Table I, signed for the target region) and the neck's counter-tilt (:data:`GAZE_KEEP`).
+    """
+    lean = np.atleast_1d(np.asarray(lean, float))
+    sign = LEAN_REGION_SIGN.get(region, 1.0) if region_blend is None else float(region_blend)
+    total = np.radians(MAX_LEAN_DEG) * np.clip(lean, 0.0, 1.0) * sign
+    out = {}
+    for joint, share in LEAN_SHARE.items():
+        limit = np.radians(TABLE_I[joint][0])
+        out[joint] = np.clip(total * share, -limit, limit)
+    # The neck takes back part of the lean (within its Table I X/Y limit) so the face does not tip up
+    # and bare the throat while the trunk withdraws: the eyes stay on the threat (our addition).
+    neck_limit = np.radians(TABLE_I["neck"][0])
+    out["neck"] = np.clip(-GAZE_KEEP * sum(out[j] for j in LEAN_SHARE), -neck_limit, neck_limit)
+    return out
+
+
+def lean_axis(travel: np.ndarray) -> np.ndarray:
+    """Lean Away's axis (Section III-C-1): horizontal, perpendicular to the travel (``UP x travel``)."""
+    return unit(cross3(UP, horizontal(travel)))
+
+
 def lean_away(lean: np.ndarray | float, travel: np.ndarray, region: str = "head",
               region_blend: float | None = None) -> dict[str, np.ndarray]:
     """Lean Away (Section III-C-1): bend the spine so the head withdraws along the threat's travel.
@@ -135,22 +161,8 @@ def lean_away(lean: np.ndarray | float, travel: np.ndarray, region: str = "head"
 
     Returns joint -> (K, 3) world rotation vectors (pelvis, waist, back, and the neck's counter-tilt).
     """
-    lean = np.atleast_1d(np.asarray(lean, float))
-    sign = LEAN_REGION_SIGN.get(region, 1.0) if region_blend is None else float(region_blend)
-    axis = unit(cross3(UP, horizontal(travel)))
-    total = np.radians(MAX_LEAN_DEG) * np.clip(lean, 0.0, 1.0) * sign
-    out = {}
-    for joint, share in LEAN_SHARE.items():
-        limit = np.radians(TABLE_I[joint][0])
-        angle = np.clip(total * share, -limit, limit)
-        out[joint] = angle[:, None] * axis[None, :]
-    # The neck takes back part of the lean (within its Table I X/Y limit) so the face does not tip up
-    # and bare the throat while the trunk withdraws: the eyes stay on the threat (our addition).
-    neck_limit = np.radians(TABLE_I["neck"][0])
-    neck = np.clip(-GAZE_KEEP * sum(np.clip(total * sh, -np.radians(TABLE_I[j][0]), np.radians(TABLE_I[j][0]))
-                                    for j, sh in LEAN_SHARE.items()), -neck_limit, neck_limit)
-    out["neck"] = neck[:, None] * axis[None, :]
-    return out
+    axis = lean_axis(travel)
+    return {j: a[:, None] * axis[None, :] for j, a in lean_angles(lean, region, region_blend).items()}
 
 
 def turn_angle_needed(head_facing: np.ndarray, travel: np.ndarray, toward_left: np.ndarray) -> np.ndarray:
@@ -174,6 +186,19 @@ def turn_angle_needed(head_facing: np.ndarray, travel: np.ndarray, toward_left: 
     return phi
 
 
+def turn_angles(turn: np.ndarray | float, phi: np.ndarray | float) -> dict[str, np.ndarray]:
+    """Turn Away's joint angles (Section III-C-2), radians about Z (see :func:`turn_away`)."""
+    turn = np.clip(np.atleast_1d(np.asarray(turn, float)), 0.0, 1.0)
+    phi = np.broadcast_to(np.atleast_1d(np.asarray(phi, float)), turn.shape)
+    mag, sign = np.abs(phi), np.sign(phi)
+    neck = np.minimum(mag, np.radians(TABLE_I["neck"][2]))
+    rest = mag - neck
+    out = {"neck": sign * neck * turn}
+    for joint, share in TURN_SHARE.items():
+        out[joint] = sign * np.minimum(share * rest, np.radians(TABLE_I[joint][2])) * turn
+    return out
+
+
 def turn_away(turn: np.ndarray | float, phi: np.ndarray | float) -> dict[str, np.ndarray]:
     """Turn Away (Section III-C-2): rotate about the spine to show the threat the back of the head.
 
@@ -182,16 +207,13 @@ def turn_away(turn: np.ndarray | float, phi: np.ndarray | float) -> dict[str, np
     the turn control (larger threats turn more).  Returns joint -> (K, 3) world rotation vectors
     about Z.
     """
-    turn = np.clip(np.atleast_1d(np.asarray(turn, float)), 0.0, 1.0)
-    phi = np.broadcast_to(np.atleast_1d(np.asarray(phi, float)), turn.shape)
-    mag, sign = np.abs(phi), np.sign(phi)
-    neck = np.minimum(mag, np.radians(TABLE_I["neck"][2]))
-    rest = mag - neck
-    out = {"neck": (sign * neck * turn)[:, None] * UP}
-    for joint, share in TURN_SHARE.items():
-        a = np.minimum(share * rest, np.radians(TABLE_I[joint][2]))
-        out[joint] = (sign * a * turn)[:, None] * UP
-    return out
+    return {j: a[:, None] * UP for j, a in turn_angles(turn, phi).items()}
+
+
+def recoil_angles(recoil_c: np.ndarray | float) -> dict[str, np.ndarray]:
+    """Recoil's clavicle angles (Section III-C-3), radians about the torso's facing (see :func:`recoil`)."""
+    a = np.radians(TABLE_I["clavicle"][0]) * np.clip(np.atleast_1d(np.asarray(recoil_c, float)), 0.0, 1.0)
+    return {"clavicle_l": a, "clavicle_r": -a}
 
 
 def recoil(recoil_c: np.ndarray | float, torso_facing: np.ndarray) -> dict[str, np.ndarray]:
@@ -202,10 +224,9 @@ def recoil(recoil_c: np.ndarray | float, torso_facing: np.ndarray) -> dict[str, 
     paper also describes is carried by Block's near reach and inward swivel for large threats.
     ``torso_facing`` is (K, 3) or (3,).  Returns joint -> (K, 3) world rotation vectors.
     """
-    c = np.clip(np.atleast_1d(np.asarray(recoil_c, float)), 0.0, 1.0)
-    f = unit(np.broadcast_to(torso_facing, c.shape + (3,)))
-    a = np.radians(TABLE_I["clavicle"][0]) * c
-    return {"clavicle_l": a[:, None] * f, "clavicle_r": -a[:, None] * f}
+    angles = recoil_angles(recoil_c)
+    f = unit(np.broadcast_to(torso_facing, angles["clavicle_l"].shape + (3,)))
+    return {j: a[:, None] * f for j, a in angles.items()}
 
 
 @dataclass
@@ -217,11 +238,40 @@ class BlockTargets:
     active: dict[str, bool]        # side -> does this arm block
 
 
+@dataclass
+class BlockLine:
+    """The threat's approach line as Block sees it (Section III-C-4); fixed for one threat and frame."""
+
+    collision: np.ndarray   # (3,) the collision point
+    u: np.ndarray           # (3,) unit, from the collision point toward the threat
+    side_axis: np.ndarray   # (3,) unit, across the line toward the character's left
+    offset: float           # each wrist's distance off the line (world units)
+    lines: np.ndarray       # (2, 3) each wrist's line through the collision point (left, right)
+    metres_per_unit: float
+
+
+def block_line(collision: np.ndarray, travel: np.ndarray, radius: float, left: np.ndarray,
+               metres_per_unit: float) -> BlockLine:
+    """The approach line through ``collision`` along ``travel`` and the wrists' lines beside it."""
+    u = -unit(np.asarray(travel, float))          # from the collision point toward the threat
+    side_axis = cross3(u, UP)
+    if np.linalg.norm(side_axis) < 1e-6:
+        side_axis = np.asarray(left, float)
+    side_axis = unit(side_axis)
+    if np.dot(side_axis, left) < 0:
+        side_axis = -side_axis                     # +side_axis points to the character's left
+    offset = min(0.5 * radius, 0.06 / metres_per_unit)
+    collision = np.asarray(collision, float)
+    lines = collision[None] + np.array([[1.0], [-1.0]]) * offset * side_axis[None]
+    return BlockLine(collision, u, side_axis, offset, lines, float(metres_per_unit))
+
+
 def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision: np.ndarray,
           travel: np.ndarray, radius: float, shoulders: dict[str, np.ndarray],
           arm_lengths: dict[str, float], left: np.ndarray, metres_per_unit: float,
           from_behind: bool = False, head: np.ndarray | None = None,
-          active: dict[str, bool] | None = None, guard: np.ndarray | None = None) -> BlockTargets:
+          active: dict[str, bool] | None = None, guard: np.ndarray | None = None,
+          line: BlockLine | None = None) -> BlockTargets:
     """Block (Section III-C-4): hands on the threat's approach line, between the threat and the body.
 
     The approach line runs through the collision point along the threat's travel.  The wrists sit
@@ -236,56 +286,61 @@ def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision
 
     ``shoulders``, ``head`` and ``guard`` are (K, 3) (the pose after the other rules); ``reach`` and
     ``swivel`` map side -> (K,) control terms in 0..1.  ``active`` fixes which arms block (the balance
-    search keeps the rule pose's choice so that the objective stays smooth).
+    search keeps the rule pose's choice so that the objective stays smooth).  ``line`` is
+    :func:`block_line` of the other arguments, when the caller has it already.  Both arms are computed
+    in one batch.
     """
-    u = -unit(np.asarray(travel, float))          # from the collision point toward the threat
-    side_axis = cross3(u, UP)
-    if np.linalg.norm(side_axis) < 1e-6:
-        side_axis = np.asarray(left, float)
-    side_axis = unit(side_axis)
-    if np.dot(side_axis, left) < 0:
-        side_axis = -side_axis                     # +side_axis points to the character's left
-    offset = min(0.5 * radius, 0.06 / metres_per_unit)
-    collision = np.asarray(collision, float)
-    protect = collision if guard is None else np.atleast_2d(np.asarray(guard, float))
-    near = np.atleast_1d((protect - collision) @ u) + NEAR_CLEARANCE_M / metres_per_unit
-    targets, swivels, act = {}, {}, {}
-    for side, sgn in (("l", 1.0), ("r", -1.0)):
-        s = np.atleast_2d(np.asarray(shoulders[side], float))
-        k = len(s)
-        c_reach = np.broadcast_to(np.clip(np.asarray(reach[side], float), 0.0, 1.0), (k,))
-        line0 = collision + sgn * offset * side_axis
-        if from_behind and head is not None:
-            h = np.atleast_2d(np.asarray(head, float))
-            targets[side] = h + 0.6 * (collision[None] - h) + sgn * offset * side_axis
-            act[side] = True if active is None else active[side]
-        else:
-            far = _far_point(s, line0, u, FAR_REACH * arm_lengths[side])
-            near_k = np.broadcast_to(near, (k,))
-            # An arm that cannot reach the near point but still reaches the line in front of the
-            # protected point blocks as far out as it can.
-            lowest = near_k - (NEAR_CLEARANCE_M - MIN_CLEARANCE_M) / metres_per_unit
-            full = _far_point(s, line0, u, arm_lengths[side])  # the whole arm's reach decides whether it can
-            ok = bool(np.isfinite(full[0]) and full[0] >= lowest[0]) if active is None else active[side]
-            far = np.where(np.isfinite(far), far, full)
-            act[side] = ok
-            far = np.where(np.isfinite(far), far, near_k)
-            near_k = np.minimum(near_k, np.maximum(far, lowest))
-            far = np.maximum(far, near_k)
-            dist = near_k + c_reach * (far - near_k)
-            targets[side] = line0[None, :] + dist[:, None] * u[None, :]
-        c_sw = np.broadcast_to(np.clip(np.asarray(swivel[side], float), 0.0, 1.0), (k,))
-        swivels[side] = SWIVEL_OUT * c_sw
-    return BlockTargets(wrist=targets, swivel=swivels, active=act)
+    if line is None:
+        line = block_line(collision, travel, radius, left, metres_per_unit)
+    sh = np.stack([np.atleast_2d(np.asarray(shoulders[s], float)) for s in ("l", "r")])    # (2, K, 3)
+    k = sh.shape[1]
+    c_reach = np.stack([np.broadcast_to(np.asarray(reach[s], float), (k,)) for s in ("l", "r")])
+    sw = np.stack([np.broadcast_to(np.asarray(swivel[s], float), (k,)) for s in ("l", "r")])
+    lengths = np.array([arm_lengths["l"], arm_lengths["r"]])
+    act = None if active is None else (active["l"], active["r"])
+    tg, swivels, ok = block_arrays(line, c_reach, sw, sh, lengths, guard=guard, head=head, active=act,
+                                   from_behind=from_behind)
+    return BlockTargets(wrist={"l": tg[0], "r": tg[1]}, swivel={"l": swivels[0], "r": swivels[1]},
+                        active={"l": ok[0], "r": ok[1]})
 
 
-def _far_point(shoulder: np.ndarray, p0: np.ndarray, u: np.ndarray, length: float) -> np.ndarray:
-    """(K,) largest ``t`` with ``|p0 + t u - shoulder| <= length`` (NaN where the line is out of reach)."""
-    w = p0[None, :] - shoulder
+def block_arrays(line: BlockLine, reach: np.ndarray, swivel: np.ndarray, shoulders: np.ndarray,
+                 arm_lengths: np.ndarray, guard: np.ndarray | None = None, head: np.ndarray | None = None,
+                 active: tuple[bool, bool] | None = None, from_behind: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool]]:
+    """:func:`block` on arrays, both arms at once: reach and swivel (2, K), shoulders (2, K, 3), arm
+    lengths (2,), in the order left, right.  Returns the wrist targets (2, K, 3), the swivels (2, K) and
+    whether each arm blocks."""
+    u, mpu = line.u, line.metres_per_unit
+    k = shoulders.shape[1]
+    swivels = SWIVEL_OUT * np.minimum(np.maximum(swivel, 0.0), 1.0)
+    if from_behind and head is not None:
+        h = np.atleast_2d(np.asarray(head, float))
+        tg = h[None] + 0.6 * (line.collision[None, None] - h[None]) + (line.lines - line.collision)[:, None]
+        return tg, swivels, (True, True) if active is None else active
+    c_reach = np.minimum(np.maximum(reach, 0.0), 1.0)
+    protect = line.collision if guard is None else np.atleast_2d(np.asarray(guard, float))
+    near = np.atleast_1d((protect - line.collision) @ u) + NEAR_CLEARANCE_M / mpu
+    near_k = np.broadcast_to(near, (2, k))
+    # The farthest point of each wrist's line within FAR_REACH of the arm and within the whole arm.
+    w = line.lines[:, None, :] - shoulders
     b = w @ u
-    c = np.sum(w * w, axis=1) - length * length
-    disc = b * b - c
-    return np.where(disc >= 0, -b + np.sqrt(np.maximum(disc, 0.0)), np.nan)
+    bc = b * b - np.einsum("ski,ski->sk", w, w)
+    disc_far = bc + (FAR_REACH * arm_lengths)[:, None] ** 2
+    disc_full = bc + arm_lengths[:, None] ** 2
+    far = np.where(disc_far >= 0, -b + np.sqrt(np.maximum(disc_far, 0.0)), np.nan)
+    full = np.where(disc_full >= 0, -b + np.sqrt(np.maximum(disc_full, 0.0)), np.nan)
+    # An arm that cannot reach the near point but still reaches the line in front of the protected
+    # point blocks as far out as it can.
+    lowest = near_k - (NEAR_CLEARANCE_M - MIN_CLEARANCE_M) / mpu
+    if active is None:
+        active = tuple(bool(np.isfinite(full[i, 0]) and full[i, 0] >= lowest[i, 0]) for i in range(2))
+    far = np.where(np.isfinite(far), far, full)
+    far = np.where(np.isfinite(far), far, near_k)
+    near_k = np.minimum(near_k, np.maximum(far, lowest))
+    far = np.maximum(far, near_k)
+    dist = near_k + c_reach * (far - near_k)
+    return line.lines[:, None, :] + dist[..., None] * u, swivels, active
 
 
 def startle_head_turn(phi_toward: np.ndarray | float) -> dict[str, np.ndarray]:

@@ -1,0 +1,89 @@
+"""The balance search's pose model on rigid groups gives the rules' pose (Sections III-C, IV).
+
+:class:`anticipation_addon.core.rulerig.RuleRig` evaluates the rules (Lean Away, Turn Away, Recoil,
+Block, the legs kept in reach and the IK chains) on rigid groups with a fraction of the numpy calls of
+:func:`anticipation_addon.core.anticipation.rules_pose`.  On real clips, for threats at the head, chest
+and pelvis from in front, the sides and behind, and for candidates scattered around the rules' control
+terms (inside and outside 0..1, the pelvis moved by up to 15 cm), the two agree on everything Eq. (1)
+reads and on every point and bone rotation of the pose the sustained result keys: to a micrometre and
+a microradian.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_rules import CLIP_NAMES, IMPACT_FRAMES, character_axes, clip_data, origination_world
+
+from anticipation_addon.core import anticipation as ant
+from anticipation_addon.core import rules
+from anticipation_addon.core import threat as th
+from anticipation_addon.core.rulerig import RuleRig
+
+pytest.importorskip("bpy")
+
+#: Positions agree to this (m); rotations to this (radians, as matrix entries).
+POS_TOL_M = 1e-6
+ROT_TOL = 1e-6
+
+#: (region, azimuth, elevation, size): the head from the front, the sides and behind, the trunk.
+THREATS = (("head", 0.0, 5.0, 0.5), ("head", 70.0, -10.0, 0.9), ("head", -45.0, 25.0, 0.1),
+           ("head", 170.0, 0.0, 0.6), ("chest", 20.0, 0.0, 0.5), ("pelvis", -30.0, 0.0, 0.4))
+
+
+def _cases():
+    for name in CLIP_NAMES:
+        yield pytest.param(name, IMPACT_FRAMES[name][0], id=f"{name}-{IMPACT_FRAMES[name][0]}")
+
+
+@pytest.mark.parametrize(("name", "frame"), list(_cases()))
+def test_rigid_group_model_gives_the_rules_pose(name, frame):
+    clip = clip_data(name)
+    model = clip.model
+    mpu = model.metres_per_unit
+    w = origination_world(clip, frame)
+    facing, left = character_axes(model, w)
+    pts = model.points(w[None])
+    rng = np.random.default_rng(7)
+    problems = []
+    for region, az, el, size in THREATS:
+        key = {"head": "head", "chest": "back", "pelvis": "pelvis"}[region]
+        frm = th.aim_direction(az, el, facing, left)
+        target = pts[key][0] + (0.0 if region == "head" else 0.3 / mpu) * frm
+        threat = th.Threat(collision_point=target, direction=-frm, speed=26.0,
+                           radius=th.radius_from_size(size), mass=th.mass_from_size(size), size=size,
+                           target_region=region, metres_per_unit=mpu)
+        rig = ant.point_rig(model, w)
+        setup = ant.threat_setup(threat, model, rig)
+        c0 = rules.initial_controls(setup.speed, setup.size, from_behind=setup.from_behind)
+        x0 = np.concatenate([np.zeros(3), c0.as_array()])
+        xs = np.vstack([x0, x0 + rng.normal(0.0, 0.3, (15, 10)) * np.r_[0.5, 0.5, 0.5, np.ones(7)]])
+        torso = [rig.skel.index(rig.role_map[r][0]) for r in ant.TORSO_ROLES if r in rig.role_map]
+        fast = RuleRig(rig, setup, ant.com_weights(rig, model), lambda r, rig=rig: ant._present(rig, r),
+                       torso, mpu)
+        got = fast.evaluate(xs)
+        ref, active = ant.rules_pose(rig, model, setup, xs)
+        label = f"{region} az {az:+.0f} el {el:+.0f} size {size}"
+        if got.active != active:
+            problems.append(f"{label}: blocking arms {got.active}, rules_pose {active}")
+            continue
+        diffs = {"COM": np.abs(got.com - ant.com_of(rig, model, ref)).max() * mpu,
+                 "pelvis height": np.abs(got.pelvis_z - ref.points[:, rig.role_point("pelvis"), 2]).max()
+                 * mpu}
+        for s, wrist in got.wrists.items():
+            diffs[f"wrist {s}"] = np.abs(wrist - ref.points[:, rig.role_point(f"wrist_{s}")]).max() * mpu
+        feet = ant.foot_point_indices(rig)
+        for j, s in enumerate("lr"):
+            moved = ref.points[:, feet[s]] - rig.positions[feet[s]]
+            diffs[f"foot {s}"] = np.abs(moved - got.feet[:, j, None]).max() * mpu
+        state = fast.state(xs)
+        diffs["every point"] = np.abs(state.points - ref.points).max() * mpu
+        for what, d in diffs.items():
+            if not d <= POS_TOL_M:
+                problems.append(f"{label}: {what} differs by {d:.2e} m")
+        rot = {"torso": np.abs(got.torso - ref.deltas[:, [rig.slot[b] for b in torso]]).max(),
+               "every bone": np.abs(state.deltas - ref.deltas).max()}
+        for what, d in rot.items():
+            if not d <= ROT_TOL:
+                problems.append(f"{label}: {what} rotation differs by {d:.2e}")
+    assert not problems, "; ".join(problems)
