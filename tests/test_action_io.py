@@ -278,6 +278,27 @@ def test_write_a_subset_without_assigning():
         write_action(obj, "bad", pose, bones=["NoSuchBone"])
 
 
+def test_write_with_key_types_keys_every_curve_linear_with_those_types():
+    """``key_types`` types each frame's keys on every curve (as the bake marks its key poses and
+    breakdowns); every key is linear (``keyframe_points.add`` makes Bezier keys)."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    frames = np.arange(1, 41, dtype=float)
+    pose, _ = read_pose_channels(obj, frames=frames)
+    items = bpy.types.Keyframe.bl_rna.properties["type"].enum_items
+    names = ["KEYFRAME", "BREAKDOWN", "MOVING_HOLD", "EXTREME", "JITTER"]
+    wanted = [names[i % len(names)] for i in range(len(frames))]
+    new = write_action(obj, "typed", pose, key_types=np.array([items[n].value for n in wanted]))
+    curves = action_fcurves(new, obj)
+    assert len(curves) > 3 * len(obj.pose.bones)
+    for fc in curves:
+        assert [k.type for k in fc.keyframe_points] == wanted, fc.data_path
+        assert {k.interpolation for k in fc.keyframe_points} == {"LINEAR"}, fc.data_path
+    plain = write_action(obj, "plain", pose)
+    assert {k.type for fc in action_fcurves(plain, obj) for k in fc.keyframe_points} == {"KEYFRAME"}
+    with pytest.raises(ValueError, match="key_types"):
+        write_action(obj, "bad", pose, key_types=np.zeros(3, dtype=int))
+
+
 def test_bad_input_gives_clear_errors():
     reset_blender()
     arm = bpy.data.armatures.new("NoAction")

@@ -366,3 +366,94 @@ def test_undo_after_the_operator_restores_the_scene(addon):
     assert thr.animation_data is None or thr.animation_data.action is None
     assert bpy.ops.ed.redo() == {"FINISHED"}
     assert bpy.data.objects[arm_name].animation_data.action.name == f"{original}.ball"
+
+
+def _aim(thr, scene, azimuth_deg: float) -> None:
+    from anticipation_addon.properties.threat import aim_object
+
+    thr.anticipation_threat.keep_aimed = False
+    thr.anticipation_threat.azimuth = math.radians(azimuth_deg)
+    aim_object(thr, scene)
+
+
+def _curve(action, obj, path: str, index: int):
+    return next(fc for fc in compat.fcurves_of(action, obj)
+                if fc.data_path == path and fc.array_index == index)
+
+
+def test_rebake_reuses_the_read_only_while_the_source_is_unchanged(addon):
+    """Re-baking after moving the threat reuses the analysis of the unchanged source (``read_reused``) and
+    gives exactly the keys of a bake that reads it afresh; an edited key value, a key added past the end,
+    a changed character height or another action assigned are all seen by the next bake."""
+    from anticipation_addon.adapters.analysis import clear_cache
+
+    arm = import_clip(CMU)
+    scene = bpy.context.scene
+    original = arm.animation_data.action
+    first_frame, last_frame = (int(f) for f in original.frame_range)
+    thr = create_threat(arm, scene, frame=95, startle=False, name="ball")
+    assert bake_threat(thr, scene).report["read_reused"] is False
+    _aim(thr, scene, 40.0)
+    warm = bake_threat(thr, scene)
+    assert warm.report["read_reused"] is True
+    keys_warm = action_keys(warm.action, arm)
+    clear_cache()
+    cold = bake_threat(thr, scene)
+    assert cold.report["read_reused"] is False
+    _assert_same_keys(keys_warm, action_keys(cold.action, arm))
+
+    # an inner key of the source edited (outside the window): the next bake reads it
+    path = 'pose.bones["Hips"].location'
+    frame = 600
+    assert not cold.report["window"][0] <= frame <= cold.report["window"][1]
+    point = _curve(original, arm, path, 2).keyframe_points[frame - first_frame]
+    assert point.co[0] == frame
+    point.co[1] += 1.0
+    edited = float(point.co[1])
+    res = bake_threat(thr, scene)
+    baked = _curve(res.action, arm, path, 2).keyframe_points[frame - first_frame]
+    assert baked.co[0] == frame and baked.co[1] == pytest.approx(edited, abs=1e-5)
+    assert res.report["read_reused"] is False
+    assert bake_threat(thr, scene).report["read_reused"] is True     # and nothing changed since
+
+    # a key added past the end: the clip is one frame longer
+    _curve(original, arm, path, 2).keyframe_points.insert(last_frame + 1, edited)
+    res = bake_threat(thr, scene)
+    assert {len(fc.keyframe_points) for fc in compat.fcurves_of(res.action, arm)} == \
+        {last_frame - first_frame + 2}
+    assert res.report["read_reused"] is False
+
+    # the character's height (its scale) changed
+    mpu = res.poses.analysis.model.metres_per_unit
+    arm.anticipation_rig.character_height *= 0.9
+    res = bake_threat(thr, scene)
+    assert res.poses.analysis.model.metres_per_unit == pytest.approx(0.9 * mpu, rel=1e-6)
+    assert res.report["read_reused"] is False
+
+    # another action assigned: it is the source now
+    other = original.copy()
+    other.name = "other"
+    compat.assign_action(arm, other)
+    res = bake_threat(thr, scene)
+    assert res.source == other and res.action.name == "other.ball"
+    assert res.report["read_reused"] is False
+
+
+def test_bake_again_after_undo(addon):
+    """Undo reloads the data; a bake afterwards (reusing nothing stale) gives the same keys as before."""
+    arm = import_clip(EYES)
+    scene = bpy.context.scene
+    arm_name = arm.name
+    create_threat(arm, scene, frame=300, name="ball")
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.ed.undo_push(message="before the bake")
+    assert bpy.ops.anticipation.bake("EXEC_DEFAULT", True) == {"FINISHED"}
+    arm = bpy.data.objects[arm_name]
+    keys = action_keys(arm.animation_data.action, arm)
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    arm = bpy.data.objects[arm_name]
+    assert arm.animation_data.action.get(SOURCE) is None
+    bpy.context.view_layer.objects.active = arm
+    assert bpy.ops.anticipation.bake("EXEC_DEFAULT", True) == {"FINISHED"}
+    arm = bpy.data.objects[arm_name]
+    _assert_same_keys(keys, action_keys(arm.animation_data.action, arm))

@@ -162,7 +162,9 @@ def bench_pose(path: Path) -> None:
     """Median time of the rules + balance for threats from many directions on a standing frame.
 
     The issue's aim for live preview is a median <= 5 ms.  Measured on the standing stretch of
-    cmu_131_01 (3dsMax CMU), for 5 azimuths x 3 elevations x 2 sizes at the head.
+    cmu_131_01 (3dsMax CMU), for 5 azimuths x 3 elevations x 2 sizes at the head, one after the other on
+    the same frame, as live preview re-solves it while the threat is dragged: the first solve also builds
+    the frame's point rig (printed apart), the others reuse it.
     """
     import bpy
     import numpy as np
@@ -182,7 +184,7 @@ def bench_pose(path: Path) -> None:
     com_la = model.com(world[la][None])[0]
     facing, left = model.frame(world[fi:fi + 1])
     head = model.points(world[fi:fi + 1])["head"][0]
-    times, iters = [], []
+    times, iters, evals = [], [], []
     for az in (-60, -30, 0, 30, 60):
         for el in (-10, 5, 20):
             for size in (0.2, 0.8):
@@ -193,41 +195,67 @@ def bench_pose(path: Path) -> None:
                 res = A.sustained_pose(model, world[fi], ch, thr, com_la, a.support.ground)
                 times.append(time.perf_counter() - t0)
                 iters.append(res.balance.iterations)
+                evals.append(res.balance.evaluations)
+    first = times[0] * 1e3
     med = float(np.median(times)) * 1e3
     lo, hi = min(times) * 1e3, max(times) * 1e3
-    print(f"pose: rules + balance median {med:.1f} ms (min {lo:.1f}, max {hi:.1f}) over {len(times)} threats "
-          f"on frame {a.data.frames[fi]:g} of {obj.name}; aim 5 ms / median = {5.0 / med:.2f}; "
-          f"BFGS iterations median {np.median(iters):g} "
-          f"(min {min(iters)}, max {max(iters)})")
+    print(f"pose: rules + balance median {med:.1f} ms (min {lo:.1f}, max {hi:.1f}; first solve on the frame "
+          f"{first:.1f} ms) over {len(times)} threats on frame {a.data.frames[fi]:g} of {obj.name}; "
+          f"aim 5 ms / median = {5.0 / med:.2f}; iterations median {np.median(iters):g} "
+          f"(min {min(iters)}, max {max(iters)}), pose-model evaluations median {np.median(evals):g}")
 
 
 @section("bake", "kinematic bake of one threat on a 120 Hz clip: real-time factor and its split, Section V")
 def bench_bake(path: Path) -> None:
-    """Clip seconds of the baked window (recognition to return) per second of compute (aim >= 20x)."""
+    """Clip seconds of the baked window (recognition to return) per second of compute (aim >= 20x).
+
+    Two figures, each the best of 3 with the split of ``report["timings_s"]`` (start to end of
+    ``bake_threat``): **cold**, the first bake of a freshly loaded clip (the source is read and measured:
+    world matrices, rig model, support on every frame), the headline; **warm**, a re-bake after moving
+    the threat, which is what an animator does next (the source's keys are read again and found
+    unchanged, so its analysis is reused: ``report["read_reused"]``).
+    """
+    import math
+
     import bpy
     import numpy as np
 
     import anticipation_addon
     from anticipation_addon.adapters.bake import bake_threat, create_threat
+    from anticipation_addon.properties.threat import aim_object
 
     clip = MOCAP_DIR / "cmu_131_01_start_walk_stop_3dsmax.bvh"
-    obj = load_clip(clip if clip.exists() else path)
-    if not hasattr(bpy.types.Object, "anticipation_threat"):
-        anticipation_addon.register()
-    scene = bpy.context.scene
-    threat = create_threat(obj, scene, frame=95, azimuth_deg=20.0, startle=True, name="bench")
-    runs = [bake_threat(threat, scene).report for _ in range(3)]
-    best = min(runs, key=lambda r: r["timings_s"]["total"])
-    t = best["timings_s"]
-    window_s = (best["window"][1] - best["window"][0] + 1) / best["fps"]
-    parts = ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in t.items() if k != "total")
-    median = np.median([r["timings_s"]["total"] for r in runs]) * 1e3
-    total = t["total"] * 1e3
-    rate = window_s / t["total"]
-    rate_no_read = window_s / (t["total"] - t["read"])
-    print(f"bake: window {window_s:.2f} s of clip at {best['fps']:.0f} fps in {total:.0f} ms ({parts}): "
-          f"real-time factor {rate:.1f}x, {rate_no_read:.1f}x without reading the action; aim 20x "
-          f"(best of {len(runs)}; median total {median:.0f} ms)")
+    clip = clip if clip.exists() else path
+    cold, warm = [], []
+    for azimuths in ((20.0, 35.0), (20.0, 5.0), (20.0, 50.0)):
+        obj = load_clip(clip)
+        if not hasattr(bpy.types.Object, "anticipation_threat"):
+            anticipation_addon.register()
+        scene = bpy.context.scene
+        threat = create_threat(obj, scene, frame=95, azimuth_deg=azimuths[0], startle=True, name="bench")
+        cold.append(bake_threat(threat, scene).report)
+        pg = threat.anticipation_threat
+        pg.keep_aimed = False
+        pg.azimuth = math.radians(azimuths[1])   # the animator moves the threat and bakes again
+        aim_object(threat, scene)
+        warm.append(bake_threat(threat, scene).report)
+    if any(r["read_reused"] for r in cold) or not all(r["read_reused"] for r in warm):
+        raise RuntimeError("bench: the cold bakes must read the clip afresh and the warm ones reuse it")
+
+    def line(label: str, runs: list[dict]) -> str:
+        best = min(runs, key=lambda r: r["timings_s"]["total"])
+        t = best["timings_s"]
+        window_s = (best["window"][1] - best["window"][0] + 1) / best["fps"]
+        parts = ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in t.items() if k != "total")
+        median = np.median([r["timings_s"]["total"] for r in runs]) * 1e3
+        return (f"{label}: window {window_s:.2f} s of clip at {best['fps']:.0f} fps in "
+                f"{t['total'] * 1e3:.0f} ms "
+                f"({parts}): real-time factor {window_s / t['total']:.1f}x, "
+                f"{window_s / (t['total'] - t['read']):.1f}x without the read; aim 20x "
+                f"(best of {len(runs)}; median total {median:.0f} ms)")
+
+    print(line("bake, cold (first bake of a freshly loaded clip)", cold))
+    print(line("bake, warm (re-bake after moving the threat; the unchanged clip's analysis reused)", warm))
 
 
 def main(argv: list[str] | None = None) -> int:

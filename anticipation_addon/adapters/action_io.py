@@ -13,13 +13,14 @@ Not evaluated: NLA strips and tracks, drivers, constraints, the action's influen
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
 from .. import compat
 from ..core.rotations import from_quaternions, to_quaternions
-from ..core.skeleton import EULER_MODES, PoseChannels
+from ..core.skeleton import EULER_MODES, PoseChannels, Skeleton
 from .armature import skeleton_from_armature
 
 #: The rotation property Blender animates for each rotation mode, and its width.
@@ -50,6 +51,11 @@ def _linear_enum() -> int:
     return bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items["LINEAR"].value
 
 
+#: Keyframe enums (``interpolation``, ``type``) are one byte in Blender's BezTriple: ``foreach_get`` and
+#: ``foreach_set`` with a uint8 buffer copy them directly, ten times faster than an int32 buffer.
+_ENUM_DTYPE = np.uint8
+
+
 def _default_frames(action: bpy.types.Action) -> np.ndarray:
     start, end = action.frame_range
     first, last = int(np.ceil(start - _FRAME_TOL)), int(np.floor(end + _FRAME_TOL))
@@ -74,10 +80,12 @@ def _fcurve_values(fc, frames: np.ndarray) -> np.ndarray | None:
     co = np.empty(2 * n, dtype=np.float32)
     points.foreach_get("co", co)
     kx, ky = co[0::2].astype(float), co[1::2].astype(float)
+    if n == len(frames) and np.array_equal(kx, frames) and np.all(kx[1:] > kx[:-1]):
+        return ky  # one key on each frame read, in order (a whole clip read)
     pos = np.clip(np.searchsorted(kx, frames - _FRAME_TOL), 0, n - 1)
     if np.all(np.abs(kx[pos] - frames) <= _FRAME_TOL) and np.all(np.diff(kx) > 0):
         return ky[pos]
-    interp = np.empty(n, dtype=np.int32)
+    interp = np.empty(n, dtype=_ENUM_DTYPE)
     points.foreach_get("interpolation", interp)
     if fc.extrapolation == "CONSTANT" and np.all(interp == _linear_enum()) and np.all(np.diff(kx) > 0):
         return np.interp(frames, kx, ky)
@@ -105,20 +113,34 @@ def _rest_values(n: int, prop: str, width: int) -> np.ndarray:
     return out
 
 
-def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = None, frames=None,
-                       unkeyed: str = "current") -> tuple[PoseChannels, dict[str, list[str]]]:
-    """Channels of every bone of ``obj`` on ``frames``, from ``action`` (Section III-B skeleton pose).
+@dataclass
+class SampledChannels:
+    """An action's animated properties sampled on frames, before any conversion (rotations as keyed).
 
-    ``action`` defaults to the object's active action, ``frames`` to every integer frame of the
-    action's frame range.  Returns the channels (bones in :func:`skeleton_from_armature` order) and a
-    dict ``bone -> ['location' | 'rotation' | 'scale']`` of channels that have no keys in the action
-    (they take the pose bone's current value, as Blender does).  A connected bone's location is never
-    reported: Blender ignores it.  Rotations are read in each bone's own rotation mode.
-
-    ``unkeyed="rest"`` gives unkeyed channels their rest values instead: the right reading of an action
-    that is not the one on the armature now (the pose bones then hold another action's values).
+    ``values[prop]`` is (F, B, width) for ``location``, ``scale`` and the rotation property of each
+    rotation mode in use, bones in :func:`skeleton_from_armature` order, unkeyed channels filled (rest
+    or current values); ``keyed[prop]`` (B,) says which bones have a curve for it.  Everything
+    :func:`read_pose_channels` returns is computed from this and the skeleton, so two samplings that
+    are :meth:`same` read the same channels.
     """
-    skel = skeleton_from_armature(obj)
+
+    frames: np.ndarray
+    values: dict[str, np.ndarray]
+    keyed: dict[str, np.ndarray]
+
+    def same(self, other: SampledChannels) -> bool:
+        """Exactly the same frames, values and keyed channels."""
+        return (np.array_equal(self.frames, other.frames) and self.values.keys() == other.values.keys()
+                and all(np.array_equal(v, other.values[k]) for k, v in self.values.items())
+                and all(np.array_equal(v, other.keyed[k]) for k, v in self.keyed.items()))
+
+
+def sample_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = None, frames=None,
+                         unkeyed: str = "current", skel: Skeleton | None = None) -> SampledChannels:
+    """The first half of :func:`read_pose_channels` (same arguments): every animated property of every
+    bone sampled on ``frames``.  Each F-Curve is read once (``keyframe_points.foreach_get('co')``):
+    when its keys sit on the frames read those are the values, else see :func:`_fcurve_values`."""
+    skel = skeleton_from_armature(obj) if skel is None else skel
     if action is None:
         ad = obj.animation_data
         action = ad.action if ad is not None else None
@@ -130,44 +152,52 @@ def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = 
 
     names = skel.names
     index = {n: i for i, n in enumerate(names)}
-    curves: dict[tuple[int, str], dict[int, object]] = {}
+    curves: dict[str, list[tuple[int, int, object]]] = {}   # prop -> (bone, array index, curve)
     for fc in action_fcurves(action, obj):
         m = _PATH.match(fc.data_path)
         if m is None:
             continue
         bone = index.get(_unescape(m.group(1)))
         if bone is not None:
-            curves.setdefault((bone, m.group(2)), {})[fc.array_index] = fc
+            curves.setdefault(m.group(2), []).append((bone, fc.array_index, fc))
 
     n_frames, n_bones = len(frames), len(names)
-
-    def channel(prop: str, width: int) -> tuple[np.ndarray, np.ndarray]:
-        """(F, B, width) values and (B,) whether any curve animated the property."""
+    props = {"location": 3, "scale": 3}
+    props.update(_ROTATION_PROP[mode] for mode in sorted(set(skel.rotation_modes)))
+    values, keyed = {}, {}
+    for prop, width in props.items():
         base = _rest_values(n_bones, prop, width) if unkeyed == "rest" else _current(obj, names, prop, width)
         vals = np.repeat(base[None], n_frames, axis=0)
-        keyed = np.zeros(n_bones, dtype=bool)
-        for (bone, p), by_index in curves.items():
-            if p != prop:
-                continue
-            for k, fc in by_index.items():
-                if 0 <= k < width:
-                    v = _fcurve_values(fc, frames)
-                    if v is not None:
-                        vals[:, bone, k] = v
-                        keyed[bone] = True
-        return vals, keyed
+        kd = np.zeros(n_bones, dtype=bool)
+        latest: dict[tuple[int, int], object] = {}   # a duplicated (path, index) curve: the last one counts
+        for bone, k, fc in curves.get(prop, ()):
+            if 0 <= k < width:
+                latest[bone, k] = fc
+        for (bone, k), fc in latest.items():
+            v = _fcurve_values(fc, frames)
+            if v is not None:
+                vals[:, bone, k] = v
+                kd[bone] = True
+        values[prop], keyed[prop] = vals, kd
+    return SampledChannels(frames=frames, values=values, keyed=keyed)
 
-    location, loc_keyed = channel("location", 3)
-    scale, scale_keyed = channel("scale", 3)
+
+def pose_channels_from(sampled: SampledChannels, skel: Skeleton
+                       ) -> tuple[PoseChannels, dict[str, list[str]]]:
+    """The second half of :func:`read_pose_channels`: rotations to quaternions, the unkeyed channels."""
+    frames, values, keyed = sampled.frames, sampled.values, sampled.keyed
+    names = skel.names
+    n_frames, n_bones = len(frames), len(names)
+    location, loc_keyed = values["location"], keyed["location"]
+    scale, scale_keyed = values["scale"], keyed["scale"]
     rotation = np.zeros((n_frames, n_bones, 4))
     rot_keyed = np.zeros(n_bones, dtype=bool)
     modes = skel.rotation_modes
     for mode in sorted(set(modes)):
-        prop, width = _ROTATION_PROP[mode]
+        prop = _ROTATION_PROP[mode][0]
         idx = np.array([i for i, m in enumerate(modes) if m == mode])
-        vals, keyed = channel(prop, width)
-        rotation[:, idx] = to_quaternions(vals[:, idx], mode)
-        rot_keyed[idx] = keyed[idx]
+        rotation[:, idx] = to_quaternions(values[prop][:, idx], mode)
+        rot_keyed[idx] = keyed[prop][idx]
 
     missing: dict[str, list[str]] = {}
     for i, name in enumerate(names):
@@ -183,8 +213,29 @@ def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = 
     return PoseChannels(frames, location, rotation, scale), missing
 
 
+def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = None, frames=None,
+                       unkeyed: str = "current", skel: Skeleton | None = None
+                       ) -> tuple[PoseChannels, dict[str, list[str]]]:
+    """Channels of every bone of ``obj`` on ``frames``, from ``action`` (Section III-B skeleton pose).
+
+    ``action`` defaults to the object's active action, ``frames`` to every integer frame of the
+    action's frame range.  Returns the channels (bones in :func:`skeleton_from_armature` order) and a
+    dict ``bone -> ['location' | 'rotation' | 'scale']`` of channels that have no keys in the action
+    (they take the pose bone's current value, as Blender does).  A connected bone's location is never
+    reported: Blender ignores it.  Rotations are read in each bone's own rotation mode.
+
+    ``unkeyed="rest"`` gives unkeyed channels their rest values instead: the right reading of an action
+    that is not the one on the armature now (the pose bones then hold another action's values).
+    ``skel``: :func:`skeleton_from_armature` of ``obj`` when the caller already has it.
+    (:func:`sample_pose_channels`, then :func:`pose_channels_from`.)
+    """
+    skel = skeleton_from_armature(obj) if skel is None else skel
+    return pose_channels_from(sample_pose_channels(obj, action, frames, unkeyed, skel), skel)
+
+
 def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: list[str] | None = None,
-                 assign: bool = False) -> bpy.types.Action:
+                 assign: bool = False, key_types: np.ndarray | None = None,
+                 skel: Skeleton | None = None) -> bpy.types.Action:
     """A NEW action named ``name`` (Blender adds ``.001`` if taken) holding ``pose`` for ``bones``.
 
     One linear key per frame per channel, written with ``keyframe_points.add`` + ``foreach_set``
@@ -194,9 +245,11 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     scale, F-Curves grouped by bone name.  On 4.4+/5.0 the action gets a slot for ``obj``, a layer, a
     keyframe strip and the slot's channelbag.  Existing actions are never modified; ``assign`` makes
     the new action (and its slot) ``obj``'s active one.  ``pose`` holds every bone of
-    :func:`skeleton_from_armature` (as :func:`read_pose_channels` returns it).  Section III-B.
+    :func:`skeleton_from_armature` (as :func:`read_pose_channels` returns it).  ``key_types``: the
+    keyframe type (``Keyframe.type`` enum values) of each frame's keys, on every curve (default
+    'KEYFRAME').  ``skel``: the armature's skeleton when the caller already has it.  Section III-B.
     """
-    skel = skeleton_from_armature(obj)
+    skel = skeleton_from_armature(obj) if skel is None else skel
     n_bones = len(skel)
     if pose.rotation.shape[1:] != (n_bones, 4) or pose.location.shape[1:] != (n_bones, 3):
         raise ValueError(f"pose has {pose.rotation.shape[1]} bones, armature {obj.name!r} has {n_bones}")
@@ -207,50 +260,62 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     unknown = [b for b in names if b not in known]
     if unknown:
         raise ValueError(f"no bone named {', '.join(map(repr, unknown))} in armature {obj.name!r}")
-    idx = np.array([skel.index(b) for b in names], dtype=int)
-
     frames = np.asarray(pose.frames, dtype=np.float32)
     n = len(frames)
-    modes = [obj.pose.bones[b].rotation_mode for b in names]
+    types = None
+    if key_types is not None:
+        key_types = np.asarray(key_types)
+        if key_types.shape != (n,):
+            raise ValueError(f"key_types has shape {key_types.shape}, the pose has {n} frames")
+        types = key_types.astype(_ENUM_DTYPE)
+    idx = np.array([skel.index(b) for b in names], dtype=int)
+
+    pose_bones = obj.pose.bones
+    modes = [pose_bones[b].rotation_mode for b in names]
+    # Every curve's values, (F, C) float32, in writing order: per bone location, rotation, scale.
+    blocks: list[np.ndarray] = []
+    curves: list[tuple[str, int, str]] = []   # (data path, index, group)
     rot_values: dict[int, np.ndarray] = {}
     for mode in sorted(set(modes)):
         sel = [j for j, m in enumerate(modes) if m == mode]
         vals = from_quaternions(pose.rotation[:, idx[sel]], mode)
         for k, j in enumerate(sel):
             rot_values[j] = vals[:, k]
+    for j, bone in enumerate(names):
+        i = idx[j]
+        parts = [] if skel.connected[i] else [("location", pose.location[:, i])]
+        parts += [(_ROTATION_PROP[modes[j]][0], rot_values[j]), ("scale", pose.scale[:, i])]
+        for prop, values in parts:
+            path = _bone_path(bone, prop)
+            curves += [(path, k, bone) for k in range(values.shape[1])]
+            blocks.append(values)
+    values = np.ascontiguousarray(np.concatenate(blocks, axis=1).T, dtype=np.float32)  # (C, F)
 
     action = bpy.data.actions.new(name)
     writer = compat.FCurveWriter(action, obj)
-    co = np.empty(2 * n, dtype=np.float32)
-    co[0::2] = frames
-    interp = np.full(n, _linear_enum(), dtype=np.int32)
-
+    co = np.empty((n, 2), dtype=np.float32)
+    co[:, 0] = frames
+    flat = co.reshape(-1)
+    interp = np.full(n, _linear_enum(), dtype=_ENUM_DTYPE)
     new = writer.new
     # Like Blender's own KeyframesCo, skip fcurve.update() (sorting, handles) when the keys already are
     # in order with no duplicate frames and linear: it is a third of the writing time.
     needs_update = not bool(np.all(np.diff(frames) > 0))
-
-    def put(bone: str, prop: str, values: np.ndarray) -> None:
-        path = _bone_path(bone, prop)
-        for k in range(values.shape[1]):
-            fc = new(path, k, bone)
-            points = fc.keyframe_points
-            points.add(n)
-            co[1::2] = values[:, k]
-            points.foreach_set("co", co)
-            points.foreach_set("interpolation", interp)
-            if needs_update:
-                fc.update()
-
-    for j, bone in enumerate(names):
-        i = idx[j]
-        if not skel.connected[i]:
-            put(bone, "location", pose.location[:, i])
-        put(bone, _ROTATION_PROP[modes[j]][0], rot_values[j])
-        put(bone, "scale", pose.scale[:, i])
+    for (path, k, group), v in zip(curves, values, strict=True):
+        fc = new(path, k, group)
+        points = fc.keyframe_points
+        points.add(n)
+        co[:, 1] = v
+        points.foreach_set("co", flat)
+        points.foreach_set("interpolation", interp)
+        if types is not None:
+            points.foreach_set("type", types)
+        if needs_update:
+            fc.update()
     if assign:
         compat.assign_action(obj, action, writer.slot)
     return action
 
 
-__all__ = ["action_fcurves", "read_pose_channels", "write_action"]
+__all__ = ["SampledChannels", "action_fcurves", "pose_channels_from", "read_pose_channels",
+           "sample_pose_channels", "write_action"]

@@ -5,6 +5,7 @@ What ``python -m anticipation_addon rig`` prints and ``make demo`` shows (Sectio
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import bpy
@@ -12,15 +13,21 @@ import numpy as np
 
 from ..core.fk import world_matrices
 from ..core.rig import RigModel, Support
-from ..core.roles import LABELS, ROLES
+from ..core.roles import LABELS, ROLES, RoleMap
+from ..core.skeleton import Skeleton
+from .action_io import SampledChannels
+from .armature import skeleton_from_armature
 from .rig import (
     ActionData,
     RigError,
+    action_data,
     missing_channels_warning,
-    read_action,
     require_armature,
     rig_model,
+    rig_settings,
     role_map_for,
+    sample_action,
+    scene_fps,
 )
 
 
@@ -46,23 +53,93 @@ def analyse(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | 
 
     ``unkeyed``: see :func:`.rig.read_action`.  RigError on bad input.
     """
-    require_armature(obj)
-    role_map_for(obj)  # fails early with the missing roles
-    data = read_action(obj, scene, frames, action, unkeyed)
-    if len(data.frames) == 0:
-        raise RigError(f"the action {data.action.name!r} of {obj.name!r} has no frames")
-    from .armature import skeleton_from_armature
+    skel, role_map, action, sampled = _sample(obj, frames, action, unkeyed)
+    return _measure(obj, skel, role_map, action_data(action, sampled, skel, scene))
 
+
+def _sample(obj: bpy.types.Object, frames: np.ndarray | None, action: bpy.types.Action | None,
+            unkeyed: str | None) -> tuple[Skeleton, RoleMap, bpy.types.Action, SampledChannels]:
+    """The skeleton, role map, action and its sampled channels :func:`analyse` starts from."""
+    require_armature(obj)
     skel = skeleton_from_armature(obj)
+    role_map = role_map_for(obj, skel=skel)  # fails early with the missing roles
+    action, sampled = sample_action(obj, frames, action, unkeyed, skel)
+    if len(sampled.frames) == 0:
+        raise RigError(f"the action {action.name!r} of {obj.name!r} has no frames")
+    return skel, role_map, action, sampled
+
+
+def _measure(obj: bpy.types.Object, skel: Skeleton, role_map: RoleMap, data: ActionData) -> Analysis:
+    """World matrices, rig model and support of the channels read (Sections III-B and IV)."""
     world = world_matrices(skel, data.pose)
     step = max(1, len(world) // 60)
-    model = rig_model(obj, reference=world[::step])
+    model = rig_model(obj, reference=world[::step], skel=skel, role_map=role_map)
     support = model.support(world, data.fps)
     warnings = []
     w = missing_channels_warning(data.missing, model.role_map)
     if w:
         warnings.append(w)
     return Analysis(obj=obj, model=model, data=data, world=world, support=support, warnings=warnings)
+
+
+@dataclass
+class _Reading:
+    """What an :class:`Analysis` in :data:`_SOURCES` was computed from."""
+
+    pointers: tuple[int, int]   # the armature's and the action's, at the time
+    skel: Skeleton
+    role_map: RoleMap
+    settings: tuple[float, float]
+    fps: float
+    sampled: SampledChannels
+    analysis: Analysis
+
+
+#: (armature, action) ``session_uid`` -> the last :func:`analyse_reusing` of that action on that armature.
+#: Session ids are never reused within a Blender session (a pointer can be, after a file load); an entry
+#: also needs the same pointers, so a stale Python reference to freed data is never touched.
+_SOURCES: dict[tuple[int, int], _Reading] = {}
+_SOURCES_MAX = 4
+
+
+def _same_skeleton(a: Skeleton, b: Skeleton) -> bool:
+    for f in dataclasses.fields(Skeleton):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def analyse_reusing(obj: bpy.types.Object, scene: bpy.types.Scene, action: bpy.types.Action | None = None,
+                    unkeyed: str | None = None) -> tuple[Analysis, bool]:
+    """(:func:`analyse` of ``obj``'s whole ``action``, whether it was reused): the bake's read.
+
+    The action is read every time (:func:`.action_io.read_pose_channels`, every channel of every bone on
+    every frame); the world matrices, rig model and support (most of :func:`analyse`'s time) are reused
+    from the last call for the same armature and action when everything they are computed from is
+    unchanged: the channels read (so an edited key value, an added or removed key, a changed frame
+    range or interpolation between keys all count), the unkeyed channels, the skeleton (rest pose,
+    rotation modes, object transform), the role map, the character height and mass, and the frame rate.
+    A different action is another entry.  RigError on bad input, as :func:`analyse`.
+    """
+    skel, role_map, action, sampled = _sample(obj, None, action, unkeyed)
+    settings, fps = rig_settings(obj), scene_fps(scene)
+    key = (obj.session_uid, action.session_uid)
+    pointers = (obj.as_pointer(), action.as_pointer())
+    hit = _SOURCES.get(key)
+    if (hit is not None and hit.pointers == pointers and hit.settings == settings and hit.fps == fps
+            and hit.role_map == role_map and _same_skeleton(hit.skel, skel) and hit.sampled.same(sampled)):
+        return hit.analysis, True
+    analysis = _measure(obj, skel, role_map, action_data(action, sampled, skel, scene))
+    _SOURCES.pop(key, None)
+    while len(_SOURCES) >= _SOURCES_MAX:
+        _SOURCES.pop(next(iter(_SOURCES)))
+    _SOURCES[key] = _Reading(pointers=pointers, skel=skel, role_map=role_map, settings=settings, fps=fps,
+                             sampled=sampled, analysis=analysis)
+    return analysis, False
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -195,5 +272,6 @@ def _bake_source(obj: bpy.types.Object) -> bpy.types.Action | None:
 
 
 def clear_cache() -> None:
-    """Forget every cached analysis."""
+    """Forget every cached analysis (:func:`cached_analysis` and :func:`analyse_reusing`)."""
     _CACHE.clear()
+    _SOURCES.clear()

@@ -3,7 +3,9 @@
 For one threat Empty and its target armature, :func:`bake_threat`
 
 * reads the armature's **source** action (the user's own: when the active action is already a bake
-  result, its source; a pose preview is ended first), maps and measures it (:func:`.analysis.analyse`);
+  result, its source; a pose preview is ended first), maps and measures it
+  (:func:`.analysis.analyse_reusing`: a re-bake of an unchanged source re-reads its keys to check them
+  and reuses the measurements);
 * times the anticipation (:func:`..core.timing.timing`, Fig. 6) inside the clip, computes the key poses
   (:func:`.pose.threat_poses`: origination, startle and sustained pose with its balance, Sections III-B
   to IV) and synthesises the motion from recognition to return (:func:`..core.synthesis.synthesize`);
@@ -22,8 +24,10 @@ The report (``BakeResult.report``, also stored as JSON on the result action) giv
 frame, the Timing, the sustained pose's balance iterations and the wall-clock split (``time.perf_counter``)
 into ``read`` (mapping and measuring the whole source clip), ``balance`` (the key poses: rules and the
 Section IV balance search, :func:`..core.anticipation.anticipate`), ``synthesis`` (the window, with its
-per-frame balance, :func:`..core.synthesis.synthesize`) and ``keys`` (writing the action, key types,
-markers and the Empty's path).
+per-frame balance, :func:`..core.synthesis.synthesize`) and ``keys`` (writing the action with its key
+types in one pass, markers, the Empty's path, and the scene re-evaluated on the current frame), and
+``read_reused``: whether the read found the source unchanged since an earlier bake and reused its
+measurements (a "warm" re-bake) or measured it afresh ("cold").
 
 Baking again replaces the previous result, markers and path of the same threat instead of stacking them;
 :func:`clear_bake` restores the source action and removes them all.  The dynamic response (the physics
@@ -47,7 +51,7 @@ from ..core.skeleton import PoseChannels
 from ..core.synthesis import Synthesis, synthesize
 from ..core.timing import Timing, TimingError, timing
 from ..properties.threat import ThreatError, is_threat, scene_threats, target_armature
-from .analysis import Analysis, analyse
+from .analysis import Analysis, analyse_reusing
 from .pose import PoseError, ThreatPoses, checked_threat, threat_poses
 from .rig import RigError, role_map_for, scene_fps
 
@@ -403,12 +407,6 @@ def _compose(clip: PoseChannels, syn: Synthesis, tp: ThreatPoses) -> tuple[PoseC
     return PoseChannels(frames.copy(), loc, rot, scl), drift
 
 
-def _set_key_types(action: bpy.types.Action, obj: bpy.types.Object, types: np.ndarray) -> None:
-    for fc in compat.fcurves_of(action, obj):
-        if len(fc.keyframe_points) == len(types):
-            fc.keyframe_points.foreach_set("type", types)
-
-
 def _check_threat(threat_obj: bpy.types.Object | None, scene: bpy.types.Scene) -> bpy.types.Object:
     if not is_threat(threat_obj):
         name = getattr(threat_obj, "name", None)
@@ -465,9 +463,10 @@ def bake_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene, physics: b
         with _StartleOverride(threat_obj, startle):
             try:
                 threat, _ = checked_threat(threat_obj, scene)
-                if analysis is None or analysis.obj != arm or analysis.data.action != source:
+                reused = analysis is not None and analysis.obj == arm and analysis.data.action == source
+                if not reused:
                     # Unkeyed channels at rest: after an earlier bake the pose bones hold its values.
-                    analysis = analyse(arm, scene, unkeyed="rest")
+                    analysis, reused = analyse_reusing(arm, scene, unkeyed="rest")
             except (PoseError, RigError) as exc:
                 raise BakeError(str(exc)) from None
             t_read = time.perf_counter()
@@ -544,6 +543,9 @@ def bake_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene, physics: b
         "key_pose_drift": drift,
         "timings_s": {"read": t_read - t_start, "balance": t_poses - t_read, "synthesis": t_syn - t_poses,
                       "keys": t_end - t_syn, "total": compute},
+        # Whether the read reused an earlier analysis of the unchanged source (see analyse_reusing): a
+        # re-bake ("warm") re-reads the keys only to check them; the first bake of a clip is "cold".
+        "read_reused": bool(reused),
         # Clip seconds of the baked window per compute second: the whole bake, and without reading the clip.
         "realtime_factor": _rate((hi - lo + 1) / analysis.fps, compute),
         "realtime_factor_without_read": _rate((hi - lo + 1) / analysis.fps, t_end - t_read),
@@ -577,11 +579,11 @@ def _nanmin(a: np.ndarray) -> float | None:
 
 def _write_result(arm: bpy.types.Object, name: str, pose: PoseChannels, tm: Timing,
                   syn: Synthesis) -> bpy.types.Action:
+    """The result action, keyed in one pass: values, linear interpolation and key types per frame."""
     from .action_io import write_action
 
-    action = write_action(arm, name, pose, assign=True)
-    _set_key_types(action, arm, _key_types(np.asarray(pose.frames, float), tm, syn))
-    return action
+    types = _key_types(np.asarray(pose.frames, float), tm, syn)
+    return write_action(arm, name, pose, assign=True, key_types=types)
 
 
 def _resolve_threats(scene: bpy.types.Scene, armature: bpy.types.Object | None,

@@ -13,8 +13,8 @@ import numpy as np
 from ..core.mapping import MappingError, auto_map, check_map
 from ..core.rig import RigModel
 from ..core.roles import ROLES, RoleMap
-from ..core.skeleton import PoseChannels
-from .action_io import read_pose_channels
+from ..core.skeleton import PoseChannels, Skeleton
+from .action_io import SampledChannels, pose_channels_from, sample_pose_channels
 from .armature import skeleton_from_armature
 
 
@@ -67,12 +67,13 @@ def store_role_map(obj: bpy.types.Object, role_map: RoleMap) -> None:
     props.mapped = True
 
 
-def role_map_for(obj: bpy.types.Object, auto: bool = True) -> RoleMap:
+def role_map_for(obj: bpy.types.Object, auto: bool = True, skel: Skeleton | None = None) -> RoleMap:
     """The stored role map of ``obj`` checked against its bones, or (``auto``) a fresh automatic one.
 
-    Raises RigError naming the missing roles if the rig is not usable.
+    ``skel``: :func:`.armature.skeleton_from_armature` of ``obj`` when the caller has it.  Raises
+    RigError naming the missing roles if the rig is not usable.
     """
-    skel = skeleton_from_armature(obj)
+    skel = skeleton_from_armature(obj) if skel is None else skel
     role_map = stored_role_map(obj)
     try:
         if role_map is None:
@@ -85,18 +86,26 @@ def role_map_for(obj: bpy.types.Object, auto: bool = True) -> RoleMap:
     return role_map
 
 
-def rig_model(obj: bpy.types.Object, auto: bool = True, reference: np.ndarray | None = None) -> RigModel:
+def rig_settings(obj: bpy.types.Object) -> tuple[float, float]:
+    """(character height m, total mass kg) set on ``obj`` (the defaults 1.75 m, 70 kg without them)."""
+    props = getattr(obj, "anticipation_rig", None)
+    if props is None:
+        return 1.75, 70.0
+    return float(props.character_height), float(props.total_mass)
+
+
+def rig_model(obj: bpy.types.Object, auto: bool = True, reference: np.ndarray | None = None,
+              skel: Skeleton | None = None, role_map: RoleMap | None = None) -> RigModel:
     """The pure rig model of an armature: skeleton, role map, metres per unit and mass (Section III-B).
 
     ``reference``: (F, B, 4, 4) world matrices of some frames of the motion, used to place the feet
     when the rest pose is not a standing pose (Reallusion CC_Base rigs point every bone up at rest).
+    ``skel`` and ``role_map``: the skeleton and :func:`role_map_for` of ``obj`` when the caller has them.
     """
     require_armature(obj)
-    role_map = role_map_for(obj, auto=auto)
-    skel = skeleton_from_armature(obj)
-    props = getattr(obj, "anticipation_rig", None)
-    height = props.character_height if props is not None else 1.75
-    mass = props.total_mass if props is not None else 70.0
+    skel = skeleton_from_armature(obj) if skel is None else skel
+    role_map = role_map_for(obj, auto=auto, skel=skel) if role_map is None else role_map
+    height, mass = rig_settings(obj)
     try:
         return RigModel.build(skel, role_map, character_height=height, total_mass=mass, reference=reference)
     except ValueError as exc:
@@ -123,19 +132,35 @@ def scene_fps(scene: bpy.types.Scene) -> float:
 
 
 def read_action(obj: bpy.types.Object, scene: bpy.types.Scene, frames: np.ndarray | None = None,
-                action: bpy.types.Action | None = None, unkeyed: str | None = None) -> ActionData:
+                action: bpy.types.Action | None = None, unkeyed: str | None = None,
+                skel: Skeleton | None = None) -> ActionData:
     """Read ``action`` (default: the armature's active action) on ``frames`` (default: every integer frame
     of its range).
 
     ``unkeyed``: what channels without keys take, "current" (the pose bones' values, as Blender shows
     them) or "rest"; by default "current" for the active action and "rest" for another one (the pose
-    bones then carry the other action's values).
+    bones then carry the other action's values).  ``skel``: the armature's skeleton, when known.
     """
+    action, sampled = sample_action(obj, frames, action, unkeyed, skel)
+    return action_data(action, sampled, skeleton_from_armature(obj) if skel is None else skel, scene)
+
+
+def sample_action(obj: bpy.types.Object, frames: np.ndarray | None = None,
+                  action: bpy.types.Action | None = None, unkeyed: str | None = None,
+                  skel: Skeleton | None = None) -> tuple[bpy.types.Action, SampledChannels]:
+    """(the action read, its :class:`.action_io.SampledChannels`): the first half of :func:`read_action`
+    (same arguments)."""
     active = active_action(obj) if action is None else getattr(obj.animation_data, "action", None)
     action = action if action is not None else active
     if unkeyed is None:
         unkeyed = "current" if action == active else "rest"
-    pose, missing = read_pose_channels(obj, action, frames, unkeyed=unkeyed)
+    return action, sample_pose_channels(obj, action, frames, unkeyed=unkeyed, skel=skel)
+
+
+def action_data(action: bpy.types.Action, sampled: SampledChannels, skel: Skeleton,
+                scene: bpy.types.Scene) -> ActionData:
+    """The second half of :func:`read_action`: the channels of a sampling, at the scene's frame rate."""
+    pose, missing = pose_channels_from(sampled, skel)
     return ActionData(action=action, pose=pose, fps=scene_fps(scene), missing=missing)
 
 
