@@ -163,6 +163,8 @@ def test_bake_writes_a_new_action_and_leaves_the_original_byte_identical(addon):
     curves = compat.fcurves_of(action, arm)
     assert {len(fc.keyframe_points) for fc in curves} == {last - first + 1}
     assert {fc.data_path.split('"')[1] for fc in curves} == {b.name for b in arm.pose.bones}
+    # the same channels as the source: no constant scale or non-root location curves the clip never keyed
+    assert set(action_keys(action, arm)) == set(keys_before)
 
     # markers on the Timing's frames
     tm = timing(95, fps, 0.5, startle=True, first_frame=first, last_frame=last)

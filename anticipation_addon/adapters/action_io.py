@@ -235,7 +235,8 @@ def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = 
 
 def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: list[str] | None = None,
                  assign: bool = False, key_types: np.ndarray | None = None,
-                 skel: Skeleton | None = None) -> bpy.types.Action:
+                 skel: Skeleton | None = None, unkeyed: dict[str, list[str]] | None = None,
+                 source: PoseChannels | None = None) -> bpy.types.Action:
     """A NEW action named ``name`` (Blender adds ``.001`` if taken) holding ``pose`` for ``bones``.
 
     One linear key per frame per channel, written with ``keyframe_points.add`` + ``foreach_set``
@@ -247,7 +248,12 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     the new action (and its slot) ``obj``'s active one.  ``pose`` holds every bone of
     :func:`skeleton_from_armature` (as :func:`read_pose_channels` returns it).  ``key_types``: the
     keyframe type (``Keyframe.type`` enum values) of each frame's keys, on every curve (default
-    'KEYFRAME').  ``skel``: the armature's skeleton when the caller already has it.  Section III-B.
+    'KEYFRAME').  ``skel``: the armature's skeleton when the caller already has it.  ``unkeyed``
+    (bone -> channels, as :func:`read_pose_channels` reports them missing) and ``source`` (the pose read
+    from the source action on the same frames): a channel the source does not key and ``pose`` leaves
+    as the source reads it (to float rounding) is not written, so the new action animates what the
+    source animates and what the caller changed, and Blender evaluates the rest as it did (a BVH clip's
+    constant scale and non-root location curves are left out).  Section III-B.
     """
     skel = skeleton_from_armature(obj) if skel is None else skel
     n_bones = len(skel)
@@ -281,11 +287,29 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
         vals = from_quaternions(pose.rotation[:, idx[sel]], mode)
         for k, j in enumerate(sel):
             rot_values[j] = vals[:, k]
+    def unchanged(bone: str, i: int, channel: str) -> bool:
+        if unkeyed is None or source is None or channel not in unkeyed.get(bone, ()):
+            return False
+        if channel == "rotation":
+            dots = np.abs(np.sum(pose.rotation[:, i] * source.rotation[:, i], axis=-1))
+            return bool(np.all(dots >= 1.0 - 1e-12))
+        a, b = getattr(pose, channel)[:, i], getattr(source, channel)[:, i]
+        tol = 1e-6 if channel == "scale" else loc_tol
+        return bool(np.all(np.abs(a - b) <= tol))
+
+    # Locations agree to float rounding of the armature's size (keys are float32 anyway).
+    loc_tol = 1e-6 * max(1.0, float(np.abs(skel.rest[:, :3, 3]).max()), float(np.abs(skel.tails).max()))
+
+    if source is not None and len(source.frames) != len(pose.frames):
+        raise ValueError("source and pose must be read on the same frames")
     for j, bone in enumerate(names):
         i = idx[j]
-        parts = [] if skel.connected[i] else [("location", pose.location[:, i])]
-        parts += [(_ROTATION_PROP[modes[j]][0], rot_values[j]), ("scale", pose.scale[:, i])]
-        for prop, values in parts:
+        parts = [] if skel.connected[i] else [("location", "location", pose.location[:, i])]
+        parts += [("rotation", _ROTATION_PROP[modes[j]][0], rot_values[j]),
+                  ("scale", "scale", pose.scale[:, i])]
+        for channel, prop, values in parts:
+            if unchanged(bone, i, channel):
+                continue
             path = _bone_path(bone, prop)
             curves += [(path, k, bone) for k in range(values.shape[1])]
             blocks.append(values)

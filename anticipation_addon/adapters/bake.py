@@ -502,7 +502,7 @@ def bake_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene, physics: b
         bpy.data.actions.remove(old)
     _remove_path(threat_obj)
     name = f"{source.name}.{threat_obj.name}"
-    action = _write_result(arm, name, pose, tm, syn)
+    action = _write_result(arm, name, pose, tm, syn, analysis)
     action[SOURCE] = source.name
     action[SOURCE_SLOT] = source_slot
     action[SOURCE_FAKE_USER] = fake_user
@@ -578,12 +578,17 @@ def _nanmin(a: np.ndarray) -> float | None:
 
 
 def _write_result(arm: bpy.types.Object, name: str, pose: PoseChannels, tm: Timing,
-                  syn: Synthesis) -> bpy.types.Action:
-    """The result action, keyed in one pass: values, linear interpolation and key types per frame."""
+                  syn: Synthesis, analysis: Analysis) -> bpy.types.Action:
+    """The result action, keyed in one pass: values, linear interpolation and key types per frame.
+
+    It animates what the source action animates and what the anticipation changes: a channel the
+    source does not key and the bake leaves as it was is not written (:func:`.action_io.write_action`).
+    """
     from .action_io import write_action
 
     types = _key_types(np.asarray(pose.frames, float), tm, syn)
-    return write_action(arm, name, pose, assign=True, key_types=types)
+    return write_action(arm, name, pose, assign=True, key_types=types, unkeyed=analysis.data.missing,
+                        source=analysis.data.pose)
 
 
 def _resolve_threats(scene: bpy.types.Scene, armature: bpy.types.Object | None,

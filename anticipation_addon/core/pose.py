@@ -308,7 +308,7 @@ class PointRig:
 
     def _keep_legs_in_reach(self, pts: np.ndarray, base: np.ndarray,
                             ankle_targets: dict[str, np.ndarray] | None) -> None:
-        """Lower everything but the feet just enough that both legs reach their ankles (99.9% of length)."""
+        """Lower the body just enough that both legs reach their ankles (99.9% of length)."""
         drop = np.zeros(len(pts))
         for side in SIDES:
             hip = pts[:, self.head_point(self.leg[side][0])]
@@ -321,10 +321,9 @@ class PointRig:
             top = ankle[:, 2] + np.sqrt(np.maximum(reach * reach - horiz2, 0.0))
             drop = np.maximum(drop, d[:, 2] + ankle[:, 2] - top)
         if np.any(drop > 0):
-            feet = np.zeros(pts.shape[1], bool)
-            for side in SIDES:
-                feet[self.foot_mask[side]] = True
-            pts[:, ~feet, 2] -= drop[:, None]
+            # Everything drops, the feet too: the leg chains then put each foot back on its ankle target
+            # (a foot left behind would skew the shin's old direction, and with it the ankle's channels).
+            pts[:, :, 2] -= drop[:, None]
 
     def _tracked(self, track: tuple[int, ...]) -> dict[int, np.ndarray]:
         """Bone -> positions in ``track`` of the tracked slots in its subtree (cached per ``track``)."""

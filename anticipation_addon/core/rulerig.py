@@ -366,7 +366,7 @@ class RuleRig:
         dt = d.transpose(0, 2, 1, 3).reshape(k * 3, self.g_tree * 3)
         pos = (dt @ self.v).reshape(k, 3, -1).transpose(0, 2, 1) + offset[:, None, :]  # (K, C, 3)
         col = self.col
-        # ---- Keep the legs in reach: lower everything but the feet (PointRig.evaluate's keep_reach).
+        # ---- Keep the legs in reach: lower the body (PointRig.evaluate's keep_reach).
         hips = pos[:, [col["hip_l"], col["hip_r"]]]
         dd = hips - self.ankles0[None]
         horiz2 = dd[..., 0] ** 2 + dd[..., 1] ** 2
@@ -374,7 +374,6 @@ class RuleRig:
         drop = np.maximum(np.max(hips[..., 2] - top, axis=1), 0.0)                  # (K,)
         arms = tuple(s for s in SIDES if self.active is None or self.active[s])
         ch = self._chains(arms)
-        end0 = pos[:, ch["end"]]                                   # the ankles (the feet) do not drop
         pos[..., 2] -= drop[:, None]
         p = {n: pos[:, i] for n, i in col.items()}
         # ---- Block (Section III-C-4).
@@ -387,14 +386,9 @@ class RuleRig:
             self.active = {"l": ok[0], "r": ok[1]}
             arms = tuple(s for s in SIDES if self.active[s])
             ch = self._chains(arms)
-            end0 = None
         na = len(arms)
         nc = na + 2
-        if end0 is None:  # first call: the chains were not known before Block decided
-            end0 = pos[:, ch["end"]]
-            end0[:, na:, 2] += drop[:, None]
-        else:
-            end0[:, :na, 2] -= drop[:, None]
+        end0 = pos[:, ch["end"]]
         # ---- The chains (k-major rows): blocking arms to their wrist targets, legs to their fixed ankles.
         root = pos[:, ch["root"]]                                                       # (K, C, 3)
         mid0 = pos[:, ch["mid"]]
