@@ -81,7 +81,8 @@ def test_manifest_declares_the_supported_range_and_platforms():
         assert len(scipy) == 1, f"{platform}: expected one scipy wheel, got {wheels}"
         assert "-cp311-cp311-" in scipy[0], scipy[0]  # Blender 4.2-5.0: Python 3.11
         # threadpoolctl (pure Python) in every zip: the core's single-BLAS-thread guard (core/threads.py).
-        assert [w for w in wheels if w.startswith("threadpoolctl-") and w.endswith("-py3-none-any.whl")], wheels
+        pure = [w for w in wheels if w.startswith("threadpoolctl-") and w.endswith("-py3-none-any.whl")]
+        assert pure, wheels
     assert not [w for w in MANIFEST["wheels"] if Path(w).name.startswith("numpy-")], "Blender ships numpy"
 
 
