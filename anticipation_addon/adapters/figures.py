@@ -76,7 +76,7 @@ FIG4_LEGEND = ("Fig. 4: anticipation as the\nthreat changes (Sec. III-C)\n\n"
                "blue: origination pose\n(mocap, both feet planted)\n"
                "orange: sustained pose\n(rules + balance)\n"
                "red: the threat {lead_ms:.0f} ms\nbefore the impact\n\n"
-               "rows: position (right to\nleft), speed, size")
+               "rows: position (right to\nleft), speed, size (light to\nheavy, same radius)")
 #: Workbench studio light: "paint.sl" lights a floor seen almost edge-on (0.82 of white, 0.57 by default).
 STUDIO_LIGHT = "paint.sl"
 SCENE_NAME = "Anticipation Figure"
@@ -666,9 +666,11 @@ def at_azimuth(ft: FigureThreat, azimuth_deg: float) -> Threat:
 
 
 def with_size(t: Threat, size: float) -> Threat:
-    """``t`` with size ``size`` and the radius and mass that size stands for (:mod:`..core.threat`)."""
-    return replace(t, size=float(size), radius=core_threat.radius_from_size(size),
-                   mass=core_threat.mass_from_size(size))
+    """``t`` with size ``size`` and the mass it stands for (:mod:`..core.threat`: size is log mass, from
+    the beach ball's 0.1 kg to the medicine ball's 4 kg); the radius is kept, so a row of these varies
+    only how threatening the ball is (Section III-C: turn, recoil and block grow with it), and the ball
+    drawn stays the same instead of shrinking from the large, light beach ball to the small baseball."""
+    return replace(t, size=float(size), mass=core_threat.mass_from_size(size))
 
 
 def threat_geometry(t: Threat, lead_s: float = LEAD_S, trail_s: float = TRAIL_S
@@ -905,7 +907,7 @@ def render_figure4(obj: bpy.types.Object, scene: bpy.types.Scene, out_path: str 
     rows: dict[str, list[tuple[str, Threat, float]]] = {
         "position": [(_az_caption(a), at_azimuth(ft, a), a) for a in azimuths],
         "speed": [(f"{s:g} m/s", replace(base, speed=float(s)), s) for s in speeds],
-        "size": [(f"size {z:g} (r {core_threat.radius_from_size(z) * 100:.0f} cm)", with_size(base, z), z)
+        "size": [(f"size {z:g} ({core_threat.mass_from_size(z):.2g} kg)", with_size(base, z), z)
                  for z in sizes],
     }
     cells: list[Cell] = []
