@@ -102,7 +102,7 @@ def find_threat(name: str | None):
     """The threat Empty named ``name``, or the only threat in the file; CliError otherwise."""
     import bpy
 
-    from .properties.threat import is_threat
+    from .adapters.threat import is_threat
 
     if name:
         obj = bpy.data.objects.get(name)
@@ -197,7 +197,7 @@ def cmd_figure4(args: argparse.Namespace) -> int:
     import bpy
 
     from .adapters.figures import render_figure4
-    from .properties.threat import ThreatError, is_threat, target_armature
+    from .adapters.threat import ThreatError, is_threat, target_armature
 
     out = Path(args.output)
     if out.suffix.lower() != ".png":
@@ -336,7 +336,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
             raise CliError(f"threat {name!r} is not in the scene {scene.name!r}")
     startle = False if args.no_startle else None
     if not names and not specs:
-        from .properties.threat import scene_threats
+        from .adapters.threat import scene_threats
 
         others = sorted(t.name for t in scene_threats(scene) if t.anticipation_threat.target != arm)
         if others:

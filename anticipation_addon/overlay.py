@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
+from .adapters.threat import check_object, scene_threats
 from .core.threat import travel_basis
-from .properties.threat import check_object, scene_threats
 
 PATH_COLOUR = (1.0, 0.55, 0.1, 0.9)
 ARROW_COLOUR = (1.0, 0.15, 0.1, 1.0)

@@ -222,7 +222,7 @@ def bench_bake(path: Path) -> None:
 
     import anticipation_addon
     from anticipation_addon.adapters.bake import bake_threat, create_threat
-    from anticipation_addon.properties.threat import aim_object
+    from anticipation_addon.adapters.threat import aim_object
 
     clip = MOCAP_DIR / "cmu_131_01_start_walk_stop_3dsmax.bvh"
     clip = clip if clip.exists() else path

@@ -50,10 +50,10 @@ from .. import compat
 from ..core.skeleton import PoseChannels
 from ..core.synthesis import Synthesis, synthesize
 from ..core.timing import Timing, TimingError, timing
-from ..properties.threat import ThreatError, is_threat, scene_threats, target_armature
 from .analysis import Analysis, analyse_reusing
 from .pose import PoseError, ThreatPoses, checked_threat, threat_poses
 from .rig import RigError, role_map_for, scene_fps
+from .threat import ThreatError, is_threat, scene_threats, target_armature
 
 #: Custom properties on a bake result action.
 SOURCE = "anticipation_source"                  # the source (original) action's name
@@ -678,7 +678,7 @@ def create_threat(arm: bpy.types.Object, scene: bpy.types.Scene, *, frame: int, 
     """
     from ..core import threat as core_threat
     from ..operators.threat import threat_collection
-    from ..properties.threat import aim_object
+    from .threat import aim_object
 
     source, slot, _ = source_of(arm)
     first, last = _clip_range(source)

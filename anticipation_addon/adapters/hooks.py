@@ -1,6 +1,6 @@
 """Connect the threat layer to the rig model: facing, floor and scale from the character itself.
 
-The threat properties (:mod:`..properties.threat`) ask :data:`..properties.threat.HOOKS` for the
+The threat properties (:mod:`..properties.threat`) ask :data:`.threat.HOOKS` for the
 character's facing at the impact frame, the floor height and the metres per unit.  Their defaults are
 rig-agnostic (the armature object's -Y axis, world Z = 0); these read the mapped rig instead: the facing
 from hips, shoulders and feet on that frame (Section III-B), the floor from the feet over the clip.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..properties import threat as threat_props
+from . import threat as threat_props
 from .analysis import cached_analysis
 from .rig import RigError
 
@@ -53,7 +53,7 @@ def rig_target_point(arm: bpy.types.Object, scene: bpy.types.Scene, frame: int,
                      region: str) -> tuple[np.ndarray, str]:
     """(world point, bone) a threat is aimed at on ``frame``, read from the character's own motion.
 
-    The same regions as :func:`..properties.threat.default_target_point`, but from the clip's forward
+    The same regions as :func:`.threat.default_target_point`, but from the clip's forward
     kinematics rather than the evaluated pose bones, so that a pose preview or a baked result on the
     armature does not move the target.
     """

@@ -14,9 +14,9 @@ import numpy as np
 from ..core.anticipation import AnticipationPoses, anticipate, inside_body
 from ..core.skeleton import PoseChannels
 from ..core.threat import Threat
-from ..properties.threat import ThreatError, check_object, target_armature
 from .analysis import Analysis, analyse
 from .rig import RigError
+from .threat import ThreatError, check_object, target_armature
 
 
 class PoseError(ValueError):

@@ -41,11 +41,11 @@ from bpy.app.handlers import persistent
 from .. import compat
 from ..core.rotations import from_quaternions
 from ..core.skeleton import EULER_MODES, PoseChannels
-from ..properties.threat import ThreatError, is_threat, target_armature
 from .analysis import Analysis, analyse, cached_analysis
 from .armature import skeleton_from_armature
 from .pose import PoseError, ThreatPoses, threat_poses
 from .rig import RigError
+from .threat import ThreatError, is_threat, target_armature
 
 #: Custom properties on a previewing armature.
 PREVIEW_OF = "anticipation_preview_of"            # the original action's name

@@ -10,7 +10,7 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 
 from ..adapters.bake import BakeError, bake_all, clear_bake, results_of, source_of
-from ..properties.threat import is_threat, scene_threats
+from ..adapters.threat import is_threat, scene_threats
 
 
 def _active(context) -> bpy.types.Object | None:

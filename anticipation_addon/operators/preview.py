@@ -9,7 +9,7 @@ import bpy
 
 from ..adapters.pose import PoseError
 from ..adapters.preview import end_preview, is_previewing, preview_pose, previewed_threat
-from ..properties.threat import is_threat, scene_threats
+from ..adapters.threat import is_threat, scene_threats
 
 
 def threat_for(context) -> bpy.types.Object:

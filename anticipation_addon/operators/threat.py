@@ -7,14 +7,9 @@ import math
 import bpy
 from bpy.props import EnumProperty, FloatProperty
 
+from ..adapters.threat import ThreatError, aim_object, check_object, is_threat
 from ..core import threat as core_threat
-from ..properties.threat import (
-    PRESET_ITEMS,
-    ThreatError,
-    aim_object,
-    check_object,
-    is_threat,
-)
+from ..properties.threat import PRESET_ITEMS
 
 #: The collection new threats go into.
 COLLECTION_NAME = "Anticipation Threats"

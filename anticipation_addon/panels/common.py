@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..properties.threat import is_threat
+from ..adapters.threat import is_threat
 
 
 class SidebarPanel:
