@@ -25,7 +25,7 @@ Choices the paper leaves open, stated here:
   scaled by the Gauss-Newton Hessian's diagonal, stopped when an iteration gains less than
   :data:`FTOL` of the objective (besides its own gradient tolerance).  The bounds replace a penalty
   whose kink made plain BFGS crawl along a bound for 15-35 evaluations on large threats; the median
-  is now 7 evaluations.
+  is now 6 evaluations of the pose model.
 * The legs are kept in reach (the body is lowered where a leg could not reach its fixed ankle), so
   the feet do not move at all; ``err_footPos`` stays as a guard.
 """
@@ -52,7 +52,7 @@ BOUND_WEIGHT: float = 100.0
 #: wander along them; with it the search is well posed and converges in a few iterations.
 CONTROL_WEIGHT: float = 0.05
 #: The search stops when one BFGS iteration lowers Eq. (1) by less than this fraction of its value.
-FTOL: float = 3e-3
+FTOL: float = 1e-2
 
 
 @dataclass
