@@ -48,26 +48,35 @@ def rotvec_matrices(rv: np.ndarray) -> np.ndarray:
     return eye + s * km + (1.0 - c) * (km @ km)
 
 
+#: ``a @ CROSS_ROWS`` is the flattened cross-product matrix ``[a]x`` of each row ``a``.
+CROSS_ROWS = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                       [0, -1, 0, 1, 0, 0, 0, 0, 0]], float)
+
+
 def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(K, 3, 3) rotations turning directions ``a`` onto ``b`` (rows), the identity for degenerate rows.
 
-    ``R = I + [v]x + [v]x^2 / (1 + c)`` with ``v = a x b`` and ``c = a . b`` for unit vectors; exactly
+    ``R = c I + [v]x + v v^T / (1 + c)`` with ``v = a x b`` and ``c = a . b`` for unit vectors; exactly
     opposite directions turn by pi about an axis perpendicular to ``a``.
     """
-    a = np.atleast_2d(a)
-    b = np.atleast_2d(b)
-    na = np.linalg.norm(a, axis=1, keepdims=True)
-    nb = np.linalg.norm(b, axis=1, keepdims=True)
-    ok = (na[:, 0] > 1e-12) & (nb[:, 0] > 1e-12)
-    a = np.where(ok[:, None], a / np.maximum(na, 1e-300), [1.0, 0.0, 0.0])
-    b = np.where(ok[:, None], b / np.maximum(nb, 1e-300), [1.0, 0.0, 0.0])
-    v = cross3(a, b)
-    c = np.sum(a * b, axis=1)
+    a = np.atleast_2d(np.asarray(a, float))
+    b = np.atleast_2d(np.asarray(b, float))
+    na = np.sqrt(np.einsum("ki,ki->k", a, a))
+    nb = np.sqrt(np.einsum("ki,ki->k", b, b))
+    degenerate = min(na.min(), nb.min()) <= 1e-12
+    if degenerate:
+        ok = (na > 1e-12) & (nb > 1e-12)
+        a = np.where(ok[:, None], a / np.maximum(na, 1e-300)[:, None], [1.0, 0.0, 0.0])
+        b = np.where(ok[:, None], b / np.maximum(nb, 1e-300)[:, None], [1.0, 0.0, 0.0])
+    else:
+        a = a / na[:, None]
+        b = b / nb[:, None]
+    c = np.einsum("ki,ki->k", a, b)
     opposite = c < -1.0 + 1e-9
-    vx = np.zeros((len(a), 3, 3))
-    vx[:, 0, 1], vx[:, 0, 2], vx[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    vx[:, 1, 0], vx[:, 2, 0], vx[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    out = np.eye(3) + vx + (vx @ vx) / np.where(opposite, 1.0, 1.0 + c)[:, None, None]
+    v = ((a @ CROSS_ROWS).reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0]
+    out = (v * (1.0 / np.where(opposite, 1.0, 1.0 + c))[:, None])[:, :, None] * v[:, None, :]
+    out += (v @ CROSS_ROWS).reshape(-1, 3, 3)
+    out += c[:, None, None] * np.eye(3)
     if opposite.any():
         alt = cross3(a[opposite], [0.0, 0.0, 1.0])
         bad = np.linalg.norm(alt, axis=1) < 1e-6

@@ -35,7 +35,7 @@ import numpy as np
 from . import rules
 from .balance import PELVIS_SCALE_M
 from .ik import DEFAULT_POLE, two_bone_ik
-from .pose import SIDES, PointRig, PoseState, shortest_arc
+from .pose import CROSS_ROWS, SIDES, PointRig, PoseState, shortest_arc
 from .rules import Controls
 
 #: The spine joints Lean Away and Turn Away rotate, in the rules' order.
@@ -43,46 +43,7 @@ SPINE: tuple[str, ...] = ("pelvis", "waist", "back", "neck")
 
 
 #: ``a @ _POLE_CROSS.T`` is ``DEFAULT_POLE x a``.
-_POLE_CROSS = np.array([[0.0, -DEFAULT_POLE[2], DEFAULT_POLE[1]], [DEFAULT_POLE[2], 0.0, -DEFAULT_POLE[0]],
-                        [-DEFAULT_POLE[1], DEFAULT_POLE[0], 0.0]])
-#: ``f @ _CROSS`` is the flattened cross-product matrix of the rows ``f``.
-_CROSS = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0], [0, -1, 0, 1, 0, 0, 0, 0, 0]],
-                  float)
-
-
-def _cross_matrix(a: np.ndarray) -> np.ndarray:
-    """(3, 3) matrix of ``a x .``."""
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-
-
-def _unit_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of ``v`` and their norms (no guard: callers check the norms)."""
-    n = np.sqrt(np.einsum("ki,ki->k", v, v))
-    return v / np.maximum(n, 1e-300)[:, None], n
-
-
-def _arc(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
-    """:func:`.pose.shortest_arc` of rows ``a`` onto ``b`` in fewer numpy calls, or None when a row is
-    degenerate (a zero vector or opposite directions) and the general function must be used.
-
-    ``R = c I + [v]x + v v^T / (1 + c)`` with ``v = a x b`` and ``c = a . b`` for unit ``a`` and ``b``.
-    """
-    na = np.sqrt(np.einsum("ki,ki->k", a, a))
-    nb = np.sqrt(np.einsum("ki,ki->k", b, b))
-    if min(na.min(), nb.min()) <= 1e-12:
-        return None
-    a = a / na[:, None]
-    b = b / nb[:, None]
-    c = np.einsum("ki,ki->k", a, b)
-    if c.min() < -1.0 + 1e-9:
-        return None
-    v = ((a @ _CROSS).reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0]
-    out = (v * (1.0 / (1.0 + c))[:, None])[:, :, None] * v[:, None, :]
-    out += (v @ _CROSS).reshape(-1, 3, 3)
-    out += c[:, None, None] * np.eye(3)
-    return out
-
-
+_POLE_CROSS = (DEFAULT_POLE @ CROSS_ROWS).reshape(3, 3)
 def _two_bone(root: np.ndarray, l1: np.ndarray, l2: np.ndarray, target: np.ndarray, pole: np.ndarray,
               swivel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`.ik.two_bone_ik` (mid, end) in fewer numpy calls; its general form on degenerate rows.
@@ -107,7 +68,7 @@ def _two_bone(root: np.ndarray, l1: np.ndarray, l2: np.ndarray, target: np.ndarr
     u = perp / n[:, None]
     along = np.minimum(np.maximum(((l1 - l2) * reach_max + dist * dist) / (2.0 * dist), -l1), l1)
     radius = np.sqrt(np.maximum(l1 * l1 - along * along, 0.0))
-    v = ((axis @ _CROSS).reshape(-1, 3, 3) @ u[:, :, None])[:, :, 0]
+    v = ((axis @ CROSS_ROWS).reshape(-1, 3, 3) @ u[:, :, None])[:, :, 0]
     mid = root + along[:, None] * axis + (radius * np.cos(swivel))[:, None] * u \
         + (radius * np.sin(swivel))[:, None] * v
     return mid, target
@@ -271,8 +232,8 @@ class RuleRig:
     def _for_threat(self, setup) -> None:
         """What depends on the threat: the lean axis, the turn needed, the approach line."""
         self.lean_axis = rules.lean_axis(setup.travel)
-        self.kl = _cross_matrix(self.lean_axis)
-        self.kz = _cross_matrix(np.array([0.0, 0.0, 1.0]))
+        self.kl = (self.lean_axis @ CROSS_ROWS).reshape(3, 3)
+        self.kz = (np.array([0.0, 0.0, 1.0]) @ CROSS_ROWS).reshape(3, 3)
         self.phi = rules.turn_angle_needed(setup.facing, setup.travel, setup.left)
         # Lean and turn angles are linear in their (clipped) control terms within 0..1 (Table I's limits
         # are the full-control values), so each group's angle sums are a fixed vector times the control.
@@ -355,7 +316,7 @@ class RuleRig:
                 f = d[:, self.back_group] @ self.setup.facing
             else:
                 f = self._spin(tt, lt, self.facing_basis)                                 # (K, 3)
-            fx = (f @ _CROSS).reshape(k, 3, 3)
+            fx = (f @ CROSS_ROWS).reshape(k, 3, 3)
             fx2 = f[:, :, None] * f[:, None, :] - np.eye(3)
             a = (np.minimum(np.maximum(x[:, 5], 0.0), 1.0) * self.recoil_max)[None] \
                 * (self.recoil_sign * self.recoil_frac)[:, None]                              # (S, K)
@@ -444,14 +405,9 @@ class RuleRig:
                    end0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The chains' rotations (rows, 3, 3): the upper bone onto its new direction, then the lower one
         (as :meth:`.pose.PointRig.evaluate` turns them)."""
-        a1 = _arc(m_old, mid - r)
-        if a1 is None:
-            a1 = shortest_arc(m_old, mid - r)
+        a1 = shortest_arc(m_old, mid - r)
         e1 = r + (a1 @ (end0 - r)[:, :, None])[:, :, 0]
-        a2 = _arc(e1 - mid, end - mid)
-        if a2 is None:
-            a2 = shortest_arc(e1 - mid, end - mid)
-        return a1, a2
+        return a1, shortest_arc(e1 - mid, end - mid)
 
     def _group_rotations(self, d: np.ndarray, a1: np.ndarray, a2: np.ndarray, k: int, nc: int,
                          up: np.ndarray, lo: np.ndarray) -> np.ndarray:
