@@ -1,14 +1,8 @@
 """The threat stored on an Empty (``Object.anticipation_threat``), and its Blender side (Section III-A).
 
-Convention (drawn by :mod:`..overlay`): a threat is an Empty object with ``anticipation_threat.is_threat``
-set.  Its **world location at the impact frame is the collision point** (the threat's centre at impact)
-and its **local +Y axis is the direction of travel at impact**; local +Z is kept as close to world up as
-the direction allows (:func:`..core.threat.travel_basis`).  The Empty is displayed as a sphere whose
-size is the threat's radius converted to Blender units with the target rig's metres per unit.  The
-Empty is not meant to be animated: its transform is read as it is now.
-
-Reading a threat Empty into a core :class:`..core.threat.Threat`, checking it and aiming it live in
-:mod:`..adapters.threat`; this module holds the property group, its update callbacks and registration.
+The Empty's convention (location at impact = collision point, local +Y = travel) is described in
+:mod:`..adapters.threat`, which reads, checks and aims threat Empties; this module holds the property
+group, its update callbacks and registration.
 """
 
 from __future__ import annotations
