@@ -205,6 +205,48 @@ def bench_pose(path: Path) -> None:
           f"(min {min(iters)}, max {max(iters)}), pose-model evaluations median {np.median(evals):g}")
 
 
+@section("live", "live pose preview: a threat dragged around the character, one update per move, Section III")
+def bench_live(path: Path) -> None:
+    """Median time of one live-preview update (solve + writing the preview action) while a threat moves.
+
+    The threat is dragged in 2-degree steps from 40 degrees on the character's right to 40 on its left,
+    re-aimed by its azimuth each step as the panel's control does, and the depsgraph handler's work
+    (:func:`anticipation_addon.adapters.preview.live_update`) runs after each move.
+    """
+    import math
+
+    import bpy
+    import numpy as np
+
+    import anticipation_addon
+    from anticipation_addon.adapters.bake import create_threat
+    from anticipation_addon.adapters.preview import end_preview, live_update, preview_pose
+    from anticipation_addon.adapters.threat import aim_object
+
+    clip = MOCAP_DIR / "cmu_131_01_start_walk_stop_3dsmax.bvh"
+    obj = load_clip(clip if clip.exists() else path)
+    if not hasattr(bpy.types.Object, "anticipation_threat"):
+        anticipation_addon.register()
+    scene = bpy.context.scene
+    threat = create_threat(obj, scene, frame=95, azimuth_deg=-40.0, name="drag")
+    preview_pose(threat, scene)
+    solve, write = [], []
+    for az in np.arange(-40.0, 40.1, 2.0):
+        threat.anticipation_threat.azimuth = math.radians(float(az))
+        aim_object(threat, scene)
+        for res in live_update(scene):
+            if res.error:
+                raise RuntimeError(res.error)
+            solve.append(res.seconds_solve)
+            write.append(res.seconds_write)
+    end_preview(obj)
+    total = np.array(solve) + np.array(write)
+    med = float(np.median(total)) * 1e3
+    print(f"live: preview update median {med:.1f} ms (solve {np.median(solve) * 1e3:.1f} ms, write "
+          f"{np.median(write) * 1e3:.1f} ms) over {len(total)} moves of a dragged threat: "
+          f"{1e3 / med:.0f} updates per second")
+
+
 @section("bake", "kinematic bake of one threat on a 120 Hz clip: real-time factor and its split, Section V")
 def bench_bake(path: Path) -> None:
     """Clip seconds of the baked window (recognition to return) per second of compute (aim >= 20x).

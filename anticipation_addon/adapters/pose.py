@@ -50,11 +50,12 @@ def checked_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene) -> tupl
 
 
 def threat_poses(threat_obj: bpy.types.Object, scene: bpy.types.Scene,
-                 analysis: Analysis | None = None) -> ThreatPoses:
+                 analysis: Analysis | None = None, startle: bool | None = None) -> ThreatPoses:
     """Compute the origination, startle and sustained poses of ``threat_obj`` (Sections III-B to IV).
 
     ``analysis`` may be passed to reuse a previous reading of the same armature and action (live
-    preview); otherwise the armature's action is read afresh.
+    preview); otherwise the armature's action is read afresh.  ``startle`` overrides the threat's own
+    setting (the pose preview, which shows the sustained pose only, does not compute the startle).
     """
     try:
         arm = target_armature(threat_obj, scene)
@@ -68,6 +69,8 @@ def threat_poses(threat_obj: bpy.types.Object, scene: bpy.types.Scene,
         raise PoseError(str(exc)) from None
     # The threat's own scale must be the rig's (a collision point in rig units, physical radius).
     threat.metres_per_unit = analysis.model.metres_per_unit
+    if startle is not None:
+        threat.startle = bool(startle)
     frames = analysis.data.frames
     if not frames[0] - 0.5 <= threat.impact_frame <= frames[-1] + 0.5:
         raise PoseError(f"impact frame {threat.impact_frame} is outside the action "

@@ -228,8 +228,11 @@ def clear_cache() -> None:
     _SIGNATURES.clear()
 
 
-def compute(threat_obj: bpy.types.Object, scene: bpy.types.Scene) -> ThreatPoses:
+def compute(threat_obj: bpy.types.Object, scene: bpy.types.Scene, startle: bool | None = None) -> ThreatPoses:
     """The threat's poses on its target, from the target's own motion even while it previews.
+
+    ``startle=False`` skips the startle pose (the preview shows only the sustained pose); by default
+    the threat's own setting decides.
 
     PoseError (with the reason) on a bad threat, a missing or deleted target, an impact frame outside
     the action, or a rig that cannot be mapped; nothing is changed.
@@ -242,7 +245,7 @@ def compute(threat_obj: bpy.types.Object, scene: bpy.types.Scene) -> ThreatPoses
         arm = target_armature(threat_obj, scene)
     except ThreatError as exc:
         raise PoseError(str(exc)) from None
-    tp = threat_poses(threat_obj, scene, analysis=analysis_for(arm, scene))
+    tp = threat_poses(threat_obj, scene, analysis=analysis_for(arm, scene), startle=startle)
     pose = tp.poses.sustained.pose
     if not (np.all(np.isfinite(pose.rotation)) and np.all(np.isfinite(pose.location))
             and np.all(np.isfinite(pose.scale))):
@@ -317,7 +320,7 @@ def preview_pose(threat_obj: bpy.types.Object, scene: bpy.types.Scene) -> Previe
     frame is set to the impact frame.  Sections III-C and IV.
     """
     t0 = time.perf_counter()
-    tp = compute(threat_obj, scene)
+    tp = compute(threat_obj, scene, startle=False)   # the preview shows the sustained pose
     t1 = time.perf_counter()
     arm = tp.armature
     original = tp.analysis.data.action
@@ -549,7 +552,7 @@ def live_update(scene: bpy.types.Scene, depsgraph=None, force: bool = False) -> 
         try:
             if threat.anticipation_threat.target != arm:
                 raise PoseError(f"threat {name!r} no longer targets {arm.name!r}")
-            tp = compute(threat, scene)
+            tp = compute(threat, scene, startle=False)
             t1 = time.perf_counter()
             update_preview(arm, tp.poses.sustained.pose)
             t2 = time.perf_counter()
