@@ -101,18 +101,12 @@ CASES: tuple[Case, ...] = (
 # Known defects of the core (reported to the lead; each test below fails without its mark).  strict:
 # a fix makes the test pass and the mark must go.
 
-FRONT, LEFT80, RIGHT70 = (c.id for c in CASES[:3])
-EFRONT, ELEFT90, ERIGHT60 = (c.id for c in CASES[3:])
-RETURN_SLIDE = ("the mocap steps during the hold (left foot re-planted 27 cm away at 1.05 s); the return "
-                "blend then slides the planted foot 27 cm along the floor")
-SWIVEL = ("arm IK swivel measured about ARM_POLE = (0, 0, -1): where the hand passes under the shoulder (the "
-          "shoulder-wrist axis within 0.6 deg of straight down) or close to it (reach 0.16 arm length), the "
-          "elbow jumps 12-31 cm and turns 54-148 deg in one frame")
-OUT_OF_REACH = ("the straight return path of the hand passes 0.11 arm lengths from the shoulder, closer "
-                "than the folded arm reaches (0.13): the wrist leaves the line by 1.0-1.1 cm")
-LEG_IK = ("leg IK knee swivel/twist does not converge to the key pose or the mocap: the knee snaps 2-11 deg "
-          "(5.6 cm about the hip-ankle axis) on the sustained key, and 3.3 deg on the return frame")
-HAND_AT_KEY = "a hand turns 0.9-12 deg on a key frame, 0.1-5.7 deg one frame either side"
+EFRONT, ERIGHT60 = CASES[3].id, CASES[5].id
+STARTLE_LOOKAHEAD = ("the startle pose is built on the mocap a look-ahead (83 ms) after its key frame "
+                     "(Section III-D, core/anticipation.py): on the key the hands, which the startle leaves "
+                     "alone, are the mocap's 2-3 frames ahead; this hand moves up to 21-24 deg a frame at "
+                     "24-30 fps and the displacement map passes that 7-36 deg offset in a 3-4 frame blend, "
+                     "so the hand's change on the seam frame exceeds the bound by 0.6-1.0 deg")
 
 
 def _known(**by_test: dict[str, str]) -> dict[str, dict[str, str]]:
@@ -123,27 +117,12 @@ def _at(case: str, fps: tuple[int, ...], reason: str) -> dict[str, str]:
     return {f"{case}-{f}fps": reason for f in fps}
 
 
-UPPER_ARM = ("where the straight hand path passes close to the shoulder (the arm folds to ~0.1 of its "
-             "length) the upper arm twists 40-150 deg in one frame (elbow direction slerped between keys)")
-SEAMS = f"{LEG_IK}; {HAND_AT_KEY}"
 KNOWN: dict[str, dict[str, str]] = _known(
-    test_planted_feet_do_not_slide_more_than_the_mocap={
-        f"{c.id}-{f}fps": RETURN_SLIDE for c in CASES[:3] for f in FPS},
-    test_largest_joint_rotation_change_is_comparable_to_the_mocaps={
-        **_at(LEFT80, (120,), UPPER_ARM), **_at(ELEFT90, (24, 60, 120), UPPER_ARM),
-        **_at(ERIGHT60, FPS, UPPER_ARM)},
     test_no_velocity_jump_at_the_blend_seams={
-        **_at(FRONT, FPS, SEAMS), **_at(LEFT80, (120,), SEAMS), **_at(RIGHT70, (60, 120), SEAMS),
-        **_at(EFRONT, FPS, SEAMS), **_at(ELEFT90, (30, 60, 120), SEAMS),
-        **_at(ERIGHT60, (30, 60, 120), SEAMS)},
-    test_peak_joint_speeds_converge_with_the_frame_rate={
-        c.id: f"{LEG_IK}; {UPPER_ARM}" for c in CASES},
+        **_at(EFRONT, (24,), STARTLE_LOOKAHEAD), **_at(ERIGHT60, (30,), STARTLE_LOOKAHEAD)},
 )
-#: At the bound (1.0-1.1 cm, 22.7 against 22.8 deg): fail or pass with the bpy version and small core changes.
-FLAKY: dict[str, dict[str, str]] = _known(
-    test_largest_joint_rotation_change_is_comparable_to_the_mocaps=_at(FRONT, (120,), SWIVEL),
-    test_hands_move_on_straight_lines_within_each_blend_segment=_at(LEFT80, (60, 120), OUT_OF_REACH),
-)
+#: Cases at their bound that fail or pass with the bpy version and small core changes (none at present).
+FLAKY: dict[str, dict[str, str]] = _known()
 
 
 def params(test: str, items: list[tuple[tuple, str]]) -> list:

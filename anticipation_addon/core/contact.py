@@ -299,11 +299,15 @@ def support_margins(com_xy: np.ndarray, foot_pts: dict[str, np.ndarray], planted
     """
     com_xy = np.asarray(com_xy, float)[:, :2]
     polys = [support_polygon(foot_pts, planted, f, ground, max_height) for f in range(len(com_xy))]
+    return polygon_margins(com_xy, polys)
+
+
+def polygon_margins(xy: np.ndarray, polys: list[np.ndarray]) -> np.ndarray:
+    """(F,) :func:`support_margin` of points (F, 2) to one CCW polygon per frame (NaN where it is empty)."""
     counts = np.array([len(q) for q in polys], int)
-    nmax = int(counts.max(initial=0))
-    pad = np.zeros((len(polys), nmax, 2))
+    pad = np.zeros((len(polys), int(counts.max(initial=0)), 2))
     for f, q in enumerate(polys):
         if len(q):
-            pad[f, : len(q)] = q
+            pad[f, :len(q)] = q
             pad[f, len(q):] = q[-1]
-    return _margins(com_xy, pad, counts)
+    return _margins(np.asarray(xy, float)[:, :2], pad, counts)
