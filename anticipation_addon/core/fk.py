@@ -30,7 +30,7 @@ import numpy as np
 
 from .rotations import matrices_to_quaternions, quaternions_to_matrices
 from .skeleton import PoseChannels, Skeleton
-from .vec import affine_inverse, inverse3
+from .vec import affine_inverse, det3, inverse3
 
 #: ``Bone.inherit_scale`` modes implemented (all of Blender's).
 INHERIT_SCALE_MODES: tuple[str, ...] = ("FULL", "FIX_SHEAR", "ALIGNED", "AVERAGE", "NONE", "NONE_LEGACY")
@@ -110,7 +110,7 @@ def _size_fix_shear(m: np.ndarray) -> np.ndarray:
     """Blender's ``mat4_to_size_fix_shear``: axis lengths rescaled to the matrix's true volume."""
     size = _column_norms(m)
     volume = np.prod(size, axis=-1)
-    det = np.linalg.det(m[..., :3, :3])
+    det = det3(m[..., :3, :3])
     fac = np.cbrt(np.abs(det / np.where(volume == 0.0, 1.0, volume)))
     return np.where((volume != 0.0)[..., None], size * fac[..., None], size)
 
@@ -241,7 +241,7 @@ def _parent_transform(skel: Skeleton, i: int, parent_pose: np.ndarray | None, of
             elif mode == "ALIGNED":
                 post_scale = _size_fix_shear(parent_pose)
         if mode == "AVERAGE":
-            vol = np.cbrt(np.abs(np.linalg.det(parent_pose[:, :3, :3])))
+            vol = np.cbrt(np.abs(det3(parent_pose[:, :3, :3])))
             tmat = tmat.copy()
             tmat[:, :3, :3] *= vol[:, None, None]
         rotscale = tmat @ offs
@@ -454,7 +454,7 @@ def _decompose(basis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Blender's ``mat4_to_loc_rot_size`` on (..., 4, 4): location, unit quaternion, scale."""
     m3 = basis[..., :3, :3]
     scale = np.linalg.norm(m3, axis=-2)
-    neg = np.linalg.det(m3) < 0.0
+    neg = det3(m3) < 0.0
     scale = np.where(neg[..., None], -scale, scale)
     rot = m3 / np.where(scale == 0.0, 1.0, scale)[..., None, :]
     return basis[..., :3, 3].copy(), matrices_to_quaternions(rot), scale

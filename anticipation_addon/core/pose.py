@@ -28,7 +28,7 @@ from .fk import channels_from_pose_matrices
 from .ik import DEFAULT_POLE, two_bone_ik
 from .roles import RoleMap
 from .skeleton import PoseChannels, Skeleton
-from .vec import affine_inverse, cross3, inverse3
+from .vec import affine_inverse, cross3, det3, inverse3
 
 SIDES: tuple[str, ...] = ("l", "r")
 
@@ -90,7 +90,7 @@ def _polar(m: np.ndarray) -> np.ndarray:
     """The nearest rotation to each 3x3 matrix (polar decomposition through the SVD)."""
     u, _, vt = np.linalg.svd(m)
     r = u @ vt
-    flip = np.linalg.det(r) < 0
+    flip = det3(r) < 0
     if np.any(flip):
         u[flip, :, -1] *= -1
         r = u @ vt

@@ -87,9 +87,35 @@ def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def matrices_to_quaternions(m: np.ndarray) -> np.ndarray:
-    """Unit quaternions ``(..., 4)`` (w, x, y, z) of rotation matrices ``(..., 3, 3)`` (via scipy)."""
+    """Unit quaternions ``(..., 4)`` (w, x, y, z) of rotation matrices ``(..., 3, 3)``, ``w >= 0``.
+
+    Closed form, branching on the largest of ``w, x, y, z`` for accuracy (the method of Blender's own
+    ``mat3_normalized_to_quat``); no LAPACK call (scipy's ``from_matrix`` orthogonalises with a batched
+    SVD that costs milliseconds on a few thousand matrices).  The matrices must be rotations up to
+    rounding.
+    """
     m = np.asarray(m, dtype=float)
-    return _from_scipy(Rotation.from_matrix(m.reshape(-1, 3, 3)), m.shape[:-2])
+    shape = m.shape[:-2]
+    r = m.reshape(-1, 3, 3)
+    m00, m01, m02 = r[:, 0, 0], r[:, 0, 1], r[:, 0, 2]
+    m10, m11, m12 = r[:, 1, 0], r[:, 1, 1], r[:, 1, 2]
+    m20, m21, m22 = r[:, 2, 0], r[:, 2, 1], r[:, 2, 2]
+    # 4 w^2, 4 x^2, 4 y^2, 4 z^2 (up to the rounding that the branch choice guards against)
+    sq = np.stack([1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22, 1.0 - m00 + m11 - m22,
+                   1.0 - m00 - m11 + m22], axis=1)
+    big = np.argmax(sq, axis=1)
+    s4 = 2.0 * np.sqrt(np.maximum(sq[np.arange(len(r)), big], 1e-300))       # 4 * the largest component
+    a, b, c = m21 - m12, m02 - m20, m10 - m01       # 4 w x, 4 w y, 4 w z
+    d, e, f = m01 + m10, m02 + m20, m12 + m21       # 4 x y, 4 x z, 4 y z
+    cand = np.stack([
+        np.stack([0.25 * s4, a / s4, b / s4, c / s4], axis=1),
+        np.stack([a / s4, 0.25 * s4, d / s4, e / s4], axis=1),
+        np.stack([b / s4, d / s4, 0.25 * s4, f / s4], axis=1),
+        np.stack([c / s4, e / s4, f / s4, 0.25 * s4], axis=1)], axis=1)
+    q = cand[np.arange(len(r)), big]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 0] < 0.0] *= -1.0
+    return q.reshape(shape + (4,))
 
 
 def _from_scipy(rot: Rotation, shape: tuple[int, ...]) -> np.ndarray:

@@ -28,6 +28,14 @@ def horizontal(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def det3(m: np.ndarray) -> np.ndarray:
+    """Determinants of (..., 3, 3) matrices in closed form (numpy's batched ``det`` goes through LAPACK)."""
+    m = np.asarray(m, float)
+    return (m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
+            - m[..., 0, 1] * (m[..., 1, 0] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 0])
+            + m[..., 0, 2] * (m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0]))
+
+
 def inverse3(m: np.ndarray) -> np.ndarray:
     """Inverse of (..., 3, 3) matrices by the adjugate (no LAPACK call: numpy's batched inverse goes
     through a threaded OpenBLAS that costs milliseconds per call on small batches)."""
