@@ -164,7 +164,8 @@ def test_bake_writes_a_new_action_and_leaves_the_original_byte_identical(addon):
     assert {len(fc.keyframe_points) for fc in curves} == {last - first + 1}
     assert {fc.data_path.split('"')[1] for fc in curves} == {b.name for b in arm.pose.bones}
     # the same channels as the source: no constant scale or non-root location curves the clip never keyed
-    assert set(action_keys(action, arm)) == set(keys_before)
+    result_keys = action_keys(action, arm)
+    assert set(result_keys) == set(keys_before)
 
     # markers on the Timing's frames
     tm = timing(95, fps, 0.5, startle=True, first_frame=first, last_frame=last)
@@ -177,6 +178,12 @@ def test_bake_writes_a_new_action_and_leaves_the_original_byte_identical(addon):
     assert abs((marks["startle"][0] - marks["recognize"][0]) / fps - 0.150) < 1.0 / fps
     assert marks["return"][0] == math.ceil(tm.ret - 1e-9)
     assert res.report["frames"] == {k: v[0] for k, v in marks.items()}
+    # outside the baked window every key is the source's own, byte for byte (frames and values)
+    lo, hi = marks["recognize"][0], marks["return"][0]
+    for path, co in result_keys.items():
+        src, ours = keys_before[path].reshape(-1, 2), co.reshape(-1, 2)
+        outside = (src[:, 0] < lo) | (src[:, 0] > hi)
+        assert outside.sum() > 100 and np.array_equal(ours[outside], src[outside]), path
 
     # back on the mocap at the return (and outside the window); clearly not the mocap at the impact
     h = _height(arm)

@@ -233,10 +233,34 @@ def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = 
     return pose_channels_from(sample_pose_channels(obj, action, frames, unkeyed, skel), skel)
 
 
+def _rotation_values(pose: PoseChannels, bones: np.ndarray, mode: str, source: PoseChannels | None,
+                     source_values: SampledChannels | None) -> np.ndarray:
+    """(F, len(bones), width) rotation values in ``mode``: the source's own where the pose is the source's
+    (see :func:`write_action`), converted from the pose's quaternions elsewhere."""
+    prop = _ROTATION_PROP[mode][0]
+    raw = None if source_values is None else source_values.values.get(prop)
+    if (raw is None or source is None or mode == "AXIS_ANGLE" or len(source.frames) != len(pose.frames)
+            or not np.array_equal(source.frames, pose.frames)):
+        return from_quaternions(pose.rotation[:, bones], mode)
+    vals = np.array(raw[:, bones], dtype=float)
+    changed = np.any(pose.rotation[:, bones] != source.rotation[:, bones], axis=(1, 2))
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], changed.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):      # runs of changed frames [a, b)
+        conv = from_quaternions(pose.rotation[a:b, bones], mode, previous=vals[a - 1] if a > 0 else None)
+        if b < len(vals):   # the converted run must meet the source's values again (no wrap, no sign flip)
+            meets = (np.all(np.abs(conv[-1] - vals[b]) <= np.pi) if mode in EULER_MODES
+                     else np.all(np.sum(conv[-1] * vals[b], axis=-1) >= 0.0))
+            if not meets:
+                return from_quaternions(pose.rotation[:, bones], mode)
+        vals[a:b] = conv
+    return vals
+
+
 def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: list[str] | None = None,
                  assign: bool = False, key_types: np.ndarray | None = None,
                  skel: Skeleton | None = None, unkeyed: dict[str, list[str]] | None = None,
-                 source: PoseChannels | None = None) -> bpy.types.Action:
+                 source: PoseChannels | None = None,
+                 source_values: SampledChannels | None = None) -> bpy.types.Action:
     """A NEW action named ``name`` (Blender adds ``.001`` if taken) holding ``pose`` for ``bones``.
 
     One linear key per frame per channel, written with ``keyframe_points.add`` + ``foreach_set``
@@ -253,7 +277,11 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     from the source action on the same frames): a channel the source does not key and ``pose`` leaves
     as the source reads it (to float rounding) is not written, so the new action animates what the
     source animates and what the caller changed, and Blender evaluates the rest as it did (a BVH clip's
-    constant scale and non-root location curves are left out).  Section III-B.
+    constant scale and non-root location curves are left out).  ``source_values``: the source's sampled
+    values (:func:`sample_pose_channels`) on the same frames as ``source``; on the frames where ``pose``
+    equals ``source`` the rotation keys then take the source's own values (byte for byte what it keyed,
+    and no conversion), and only the frames in between are converted, continuous with them.
+    Section III-B.
     """
     skel = skeleton_from_armature(obj) if skel is None else skel
     n_bones = len(skel)
@@ -284,7 +312,7 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     rot_values: dict[int, np.ndarray] = {}
     for mode in sorted(set(modes)):
         sel = [j for j, m in enumerate(modes) if m == mode]
-        vals = from_quaternions(pose.rotation[:, idx[sel]], mode)
+        vals = _rotation_values(pose, idx[sel], mode, source, source_values)
         for k, j in enumerate(sel):
             rot_values[j] = vals[:, k]
     def unchanged(bone: str, i: int, channel: str) -> bool:

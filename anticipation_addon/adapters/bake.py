@@ -588,7 +588,7 @@ def _write_result(arm: bpy.types.Object, name: str, pose: PoseChannels, tm: Timi
 
     types = _key_types(np.asarray(pose.frames, float), tm, syn)
     return write_action(arm, name, pose, assign=True, key_types=types, unkeyed=analysis.data.missing,
-                        source=analysis.data.pose)
+                        source=analysis.data.pose, source_values=analysis.data.sampled)
 
 
 def _resolve_threats(scene: bpy.types.Scene, armature: bpy.types.Object | None,

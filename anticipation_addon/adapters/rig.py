@@ -120,6 +120,7 @@ class ActionData:
     pose: PoseChannels
     fps: float
     missing: dict[str, list[str]] = field(default_factory=dict)
+    sampled: SampledChannels | None = None   # the values as keyed, before any conversion
 
     @property
     def frames(self) -> np.ndarray:
@@ -161,7 +162,7 @@ def action_data(action: bpy.types.Action, sampled: SampledChannels, skel: Skelet
                 scene: bpy.types.Scene) -> ActionData:
     """The second half of :func:`read_action`: the channels of a sampling, at the scene's frame rate."""
     pose, missing = pose_channels_from(sampled, skel)
-    return ActionData(action=action, pose=pose, fps=scene_fps(scene), missing=missing)
+    return ActionData(action=action, pose=pose, fps=scene_fps(scene), missing=missing, sampled=sampled)
 
 
 def missing_channels_warning(missing: dict[str, list[str]], role_map: RoleMap) -> str | None:
