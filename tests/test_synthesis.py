@@ -98,29 +98,15 @@ CASES: tuple[Case, ...] = (
 )
 
 # ----------------------------------------------------------------------------------------------------
-# Known defects of the core (reported to the lead; each test below fails without its mark).  strict:
-# a fix makes the test pass and the mark must go.
-
-EFRONT, ERIGHT60 = CASES[3].id, CASES[5].id
-STARTLE_LOOKAHEAD = ("the startle pose is built on the mocap a look-ahead (83 ms) after its key frame "
-                     "(Section III-D, core/anticipation.py): on the key the hands, which the startle leaves "
-                     "alone, are the mocap's 2-3 frames ahead; this hand moves up to 21-24 deg a frame at "
-                     "24-30 fps and the displacement map passes that 7-36 deg offset in a 3-4 frame blend, "
-                     "so the hand's change on the seam frame exceeds the bound by 0.6-1.0 deg")
+# Known defects of the core: test -> {case id: reason}, each marked xfail(strict) so that a fix makes
+# the test pass and the mark must go.  None at present.
 
 
 def _known(**by_test: dict[str, str]) -> dict[str, dict[str, str]]:
     return by_test
 
 
-def _at(case: str, fps: tuple[int, ...], reason: str) -> dict[str, str]:
-    return {f"{case}-{f}fps": reason for f in fps}
-
-
-KNOWN: dict[str, dict[str, str]] = _known(
-    test_no_velocity_jump_at_the_blend_seams={
-        **_at(EFRONT, (24,), STARTLE_LOOKAHEAD), **_at(ERIGHT60, (30,), STARTLE_LOOKAHEAD)},
-)
+KNOWN: dict[str, dict[str, str]] = _known()
 #: Cases at their bound that fail or pass with the bpy version and small core changes (none at present).
 FLAKY: dict[str, dict[str, str]] = _known()
 

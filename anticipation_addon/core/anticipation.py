@@ -6,10 +6,11 @@ This module strings the paper's Sections together for one threat and one clip:
    only one foot is planted there, the root and the free foot move as the mocap does over a short
    look-ahead (10 frames at 120 Hz) and the free foot is put down on the ground with leg IK;
 2. the rules in the paper's order (Section III-C, Table I): Lean Away, Turn Away, Recoil, Block;
-3. balance (Section IV): BFGS over the pelvis position and the seven control terms toward
+3. balance (Section IV): BFGS (L-BFGS-B) over the pelvis position and the seven control terms toward
    ``COM_des`` = a look-ahead frame's COM plus the brace offset toward the threat;
 4. startle (Section III-D): 0.2 of the maximum recoiled pose and 0.8 of the mocap a short look-ahead
-   after recognition, the head turned 40% toward the threat, no balance.
+   after recognition (where the startle peaks, 130-180 ms), the head turned 40% toward the threat, no
+   balance.
 
 Everything is in world units (the rig's Blender units); ``metres_per_unit`` converts the physical
 quantities (threat radius, brace offset, clearances).
@@ -33,7 +34,7 @@ from .rules import Controls
 from .skeleton import PoseChannels
 from .threads import single_blas_thread
 from .threat import Threat
-from .timing import STARTLE_S
+from .timing import STARTLE_S, startle_key
 from .vec import horizontal, unit
 
 #: Look-ahead of the paper: 10 frames at 120 Hz.
@@ -507,7 +508,7 @@ class _RulePose:
 
 @single_blas_thread
 def startle_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat) -> PoseChannels:
-    """The startle pose (Section III-D) on a look-ahead mocap frame (``world``, ``channels``).
+    """The startle pose (Section III-D) on the mocap frame where the startle peaks (``world``, ``channels``).
 
     0.2 of the way from the mocap toward the maximum recoiled pose (clavicles up, upper arms in,
     elbows flexed, Table I maxima) and the head turned 40% of the way toward the threat; no balance.
@@ -608,7 +609,8 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
         threat: the threat; ``threat.impact_frame`` is a scene frame of ``pose.frames``.
         planted: side -> (F,) planted flags of the clip; ``ground``: floor height (world units).
         startle_delay_s: when the startle peaks after recognition (Section V-B: 130-180 ms); the startle
-            pose is built on the mocap frame a look-ahead after that (Section III-D).
+            pose is built on the mocap frame it is keyed on (Section III-D's "short lookahead" from
+            recognition).
     """
     frames = np.asarray(pose.frames, float)
     fi = int(np.argmin(np.abs(frames - threat.impact_frame)))
@@ -625,8 +627,12 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
     startle = None
     si = None
     if threat.startle:
+        # The startle is keyed where it peaks, 130-180 ms after recognition, and built on the mocap's
+        # posture there: "following a short lookahead" (Section III-D) is the startle's own latency.
         ttc = float(np.clip(threat.ttc, 0.25, 1.0))
-        si = int(np.clip(round(fi - (ttc - startle_delay_s) * fps) + la, 0, len(frames) - 1))
+        recognize = float(threat.impact_frame) - ttc * fps
+        key = startle_key(recognize, recognize + startle_delay_s * fps, fps)
+        si = int(np.argmin(np.abs(frames - key)))
         startle = startle_pose(model, world[si], frame_channels(pose, si), threat)
     return AnticipationPoses(impact_index=fi, origination=ch, sustained=sustained, startle=startle,
                              startle_index=si, planted_at_impact=planted_fi, notes=notes, lookahead=la)

@@ -55,7 +55,7 @@ from .rotations import (
 )
 from .skeleton import PoseChannels
 from .threads import single_blas_thread
-from .timing import STARTLE_RANGE_S, Timing, ease
+from .timing import Timing, ease, startle_key
 from .vec import affine_inverse, cross3, unit
 
 #: Balance keeps COM_des this far (m) inside the frame's support polygon (the key poses, already
@@ -597,7 +597,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     startle_frame = None
     i_s = None
     if poses.startle is not None and t.startle is not None:
-        i_s = index_of(_startle_key_frame(t))
+        i_s = index_of(startle_key(t.recognize, t.startle, t.fps))
         if frames_all[i_s] < frames_all[i_p]:
             startle_frame = float(frames_all[i_s])
             key_frames["startle"] = int(round(startle_frame))
@@ -840,14 +840,6 @@ def _key_mid_dirs(key_pts: dict[str, np.ndarray], ids: list[int], ends_of: list[
     st = np.stack([dirs[n] for n in ends_of[:-1]])
     en = np.stack([dirs[n] for n in ends_of[1:]])
     return _slerp_dirs(st[seg_idx], en[seg_idx], w)
-
-
-def _startle_key_frame(t: Timing) -> float:
-    """The whole frame nearest the startle peak whose time after recognition stays in 130-180 ms."""
-    lo = t.recognize + STARTLE_RANGE_S[0] * t.fps
-    hi = t.recognize + STARTLE_RANGE_S[1] * t.fps
-    f = float(np.clip(round(t.startle), np.ceil(lo - 1e-9), np.floor(hi + 1e-9)))
-    return f if lo - 1e-9 <= f <= hi + 1e-9 else float(round(t.startle))
 
 
 def _local(frames: np.ndarray, clip_index: int, frames_all: np.ndarray) -> int:

@@ -99,3 +99,13 @@ def ease(t: np.ndarray) -> np.ndarray:
     """Ease-in / ease-out weight on [0, 1] (smoothstep ``3t^2 - 2t^3``): zero slope at both ends."""
     t = np.clip(np.asarray(t, float), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
+
+
+def startle_key(recognize: float, startle: float, fps: float) -> float:
+    """The whole frame the startle pose is keyed on (Section V-B): the one nearest the startle peak
+    ``startle`` whose time after ``recognize`` stays within 130-180 ms (the nearest whole frame when no
+    whole frame is in that range, at very low frame rates)."""
+    lo = recognize + STARTLE_RANGE_S[0] * fps
+    hi = recognize + STARTLE_RANGE_S[1] * fps
+    f = float(np.clip(round(startle), np.ceil(lo - 1e-9), np.floor(hi + 1e-9)))
+    return f if lo - 1e-9 <= f <= hi + 1e-9 else float(round(startle))
