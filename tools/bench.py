@@ -184,16 +184,17 @@ def bench_pose(path: Path) -> None:
     com_la = model.com(world[la][None])[0]
     facing, left = model.frame(world[fi:fi + 1])
     head = model.points(world[fi:fi + 1])["head"][0]
-    times, iters, evals = [], [], []
+    times, cpu, iters, evals = [], [], [], []
     for az in (-60, -30, 0, 30, 60):
         for el in (-10, 5, 20):
             for size in (0.2, 0.8):
                 frm = aim_direction(az, el, facing[0], left[0])
                 thr = Threat(collision_point=head, direction=-frm, speed=26.0, radius=radius_from_size(size),
                              mass=mass_from_size(size), size=size, metres_per_unit=model.metres_per_unit)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 res = A.sustained_pose(model, world[fi], ch, thr, com_la, a.support.ground)
                 times.append(time.perf_counter() - t0)
+                cpu.append(time.thread_time() - c0)
                 iters.append(res.balance.iterations)
                 evals.append(res.balance.evaluations)
     first = times[0] * 1e3
@@ -201,7 +202,8 @@ def bench_pose(path: Path) -> None:
     lo, hi = min(times) * 1e3, max(times) * 1e3
     print(f"pose: rules + balance median {med:.1f} ms (min {lo:.1f}, max {hi:.1f}; first solve on the frame "
           f"{first:.1f} ms) over {len(times)} threats on frame {a.data.frames[fi]:g} of {obj.name}; "
-          f"aim 5 ms / median = {5.0 / med:.2f}; iterations median {np.median(iters):g} "
+          f"aim 5 ms / median = {5.0 / med:.2f}; CPU time median {np.median(cpu) * 1e3:.1f} ms (the wall "
+          f"time also counts waiting for a core); iterations median {np.median(iters):g} "
           f"(min {min(iters)}, max {max(iters)}), pose-model evaluations median {np.median(evals):g}")
 
 

@@ -18,7 +18,7 @@ quantities (threat radius, brace offset, clearances).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -401,7 +401,16 @@ class SustainedResult:
     blocking: dict[str, bool]
     region: str
     from_behind: bool
-    points: dict[str, np.ndarray] = field(default_factory=dict)   # balanced pose's named points (3,)
+    points_state: tuple | None = None   # (rig, state) of the balanced pose, for :attr:`points`
+
+    @property
+    def points(self) -> dict[str, np.ndarray]:
+        """The balanced pose's named points (3,), world units (computed when first read)."""
+        cached = self.__dict__.get("_points")
+        if cached is None:
+            rig, state = self.points_state
+            cached = self.__dict__["_points"] = rig.points_dict(state, 0)
+        return cached
 
     @property
     def rules_pose(self) -> PoseChannels:
@@ -486,7 +495,7 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
         margin_before_m=support_margin(com0[:2], poly) * mpu,
         margin_after_m=support_margin(com1[:2], poly) * mpu,   # the feet have not moved (to 1e-12)
         polygon=poly, balance=result, blocking=active, region=setup.region, from_behind=setup.from_behind,
-        points=rig.points_dict(state1, 0),
+        points_state=(rig, state1),
     )
 
 

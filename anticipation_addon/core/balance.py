@@ -122,7 +122,7 @@ def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, 
     bal = (pose.com[:, :2] - targets.com_des[None, :2]) * mpu
     hand = [(w - targets.wrists[side][None]) * mpu for side, w in pose.wrists.items()]
     pel = ((pose.pelvis_z - targets.pelvis_z) * mpu)[:, None]
-    foot = (pose.feet * (np.sqrt(pose.feet_count)[None, :, None] * mpu)).reshape(k, -1)
+    foot = (pose.feet * pose.feet_weight).reshape(k, -1)
     return {"bal": bal, "handPos": np.concatenate(hand, axis=1) if hand else np.zeros((k, 0)),
             "torsoOrient": _torso_residual(targets.torso, pose.torso), "pelvisHt": pel, "footPos": foot}
 

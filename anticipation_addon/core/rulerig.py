@@ -83,7 +83,8 @@ class RulePose:
     torso: np.ndarray               # (K, T, 3, 3) world rotation deltas of the torso bones
     pelvis_z: np.ndarray            # (K,) pelvis height
     feet: np.ndarray                # (K, 2, 3) displacement of each foot (its ankle) from the origination
-    feet_count: np.ndarray          # (2,) contact points per foot (the residual's weight)
+    feet_count: np.ndarray          # (2,) contact points per foot
+    feet_weight: np.ndarray         # (1, 2, 1) sqrt(feet_count) * metres per unit: the feet residual's scale
     active: dict[str, bool]         # side -> does this arm block
 
 
@@ -115,6 +116,7 @@ class RuleRig:
         self.setup = setup
         self.mpu = float(metres_per_unit)
         self.active: dict[str, bool] | None = None
+        self.feet_weight = (np.sqrt(self.foot_count) * self.mpu)[None, :, None]
         self._for_threat(setup)
 
     def _structure(self, rig: PointRig, weights: np.ndarray, present, torso_bones: list[int]) -> None:
@@ -293,7 +295,6 @@ class RuleRig:
         """
         x = np.atleast_2d(x)
         k = len(x)
-        c = Controls.from_array(x[:, 3:])
         offset = x[:, :3] * (PELVIS_SCALE_M / self.mpu)
         setup = self.setup
         # ---- Lean Away, Turn Away (Section III-C-1, 2): one rotation per group.
@@ -303,6 +304,7 @@ class RuleRig:
             la, ta = cl[:, None] * self.lean_coef, ct[:, None] * self.turn_coef           # (K, G)
             lt, tt = cl * self.torso_lean, ct * self.torso_turn
         else:
+            c = Controls.from_array(x[:, 3:])
             lean = rules.lean_angles(c.lean, setup.region)
             turn = rules.turn_angles(c.turn, self.phi)
             angles = np.stack([lean[j] for j in SPINE] + [turn[j] for j in SPINE], axis=1)   # (K, 8)
@@ -397,6 +399,7 @@ class RuleRig:
         out = RulePose(com=com, wrists={s: end3[:, j] for j, s in enumerate(arms)},
                        torso=d[:, self.torso_groups], pelvis_z=p["pelvis"][:, 2],
                        feet=end3[:, na:] - self.ankles0[None], feet_count=self.foot_count,
+                       feet_weight=self.feet_weight,
                        active=dict(self.active))
         return (out, (o, mats)) if groups else out
 
