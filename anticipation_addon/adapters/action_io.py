@@ -315,18 +315,18 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
         vals = _rotation_values(pose, idx[sel], mode, source, source_values)
         for k, j in enumerate(sel):
             rot_values[j] = vals[:, k]
-    def unchanged(bone: str, i: int, channel: str) -> bool:
-        if unkeyed is None or source is None or channel not in unkeyed.get(bone, ()):
-            return False
-        if channel == "rotation":
-            dots = np.abs(np.sum(pose.rotation[:, i] * source.rotation[:, i], axis=-1))
-            return bool(np.all(dots >= 1.0 - 1e-12))
-        a, b = getattr(pose, channel)[:, i], getattr(source, channel)[:, i]
-        tol = 1e-6 if channel == "scale" else loc_tol
-        return bool(np.all(np.abs(a - b) <= tol))
-
     # Locations agree to float rounding of the armature's size (keys are float32 anyway).
     loc_tol = 1e-6 * max(1.0, float(np.abs(skel.rest[:, :3, 3]).max()), float(np.abs(skel.tails).max()))
+    same: dict[str, np.ndarray] = {}
+    if unkeyed is not None and source is not None and len(source.frames) == len(pose.frames):
+        # Per bone: does the pose leave each channel as the source reads it (on every frame)?
+        same["rotation"] = np.all(np.abs(np.einsum("fbi,fbi->fb", pose.rotation, source.rotation))
+                                  >= 1.0 - 1e-12, axis=0)
+        same["location"] = np.all(np.abs(pose.location - source.location) <= loc_tol, axis=(0, 2))
+        same["scale"] = np.all(np.abs(pose.scale - source.scale) <= 1e-6, axis=(0, 2))
+
+    def unchanged(bone: str, i: int, channel: str) -> bool:
+        return bool(same) and channel in unkeyed.get(bone, ()) and bool(same[channel][i])
 
     if source is not None and len(source.frames) != len(pose.frames):
         raise ValueError("source and pose must be read on the same frames")
