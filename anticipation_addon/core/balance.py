@@ -83,10 +83,9 @@ def _torso_residual(torso: np.ndarray, deltas: np.ndarray) -> np.ndarray:
     """(K, 3T) twice the vector part of each torso bone's rotation ``deltas`` (K, T, 3, 3) relative to the
     rule pose's ``torso`` (T, 3, 3): its squared norm is ``3 - trace``, about the squared angle."""
     rel = np.einsum("tji,ktjl->ktil", torso, deltas)
-    w = 0.5 * np.sqrt(np.maximum(1.0 + np.trace(rel, axis1=2, axis2=3), 1e-12))
-    vec = np.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
-                    rel[..., 1, 0] - rel[..., 0, 1]], axis=-1) / (2.0 * w[..., None])
-    return vec.reshape(len(deltas), -1)
+    w = np.sqrt(np.maximum(1.0 + np.einsum("ktii->kt", rel), 1e-12))            # 2 cos(angle / 2)
+    skew = (rel - rel.swapaxes(-1, -2))[..., [2, 0, 1], [1, 2, 0]]              # 2 sin(angle) axis
+    return (skew / w[..., None]).reshape(len(deltas), -1)
 
 
 def residuals(state: PoseState, com: np.ndarray, targets: Targets, wrist_idx: dict[str, int],
@@ -127,9 +126,12 @@ def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, 
             "torsoOrient": _torso_residual(targets.torso, pose.torso), "pelvisHt": pel, "footPos": foot}
 
 
+_SQRT_WEIGHTS = {key: float(np.sqrt(w)) for key, w in WEIGHTS.items()}
+
+
 def _stack(res: dict[str, np.ndarray], controls: np.ndarray, controls0: np.ndarray) -> np.ndarray:
     """All weighted residuals (K, R): Eq. (1)'s terms, the bound penalty and the pull to the rules."""
-    parts = [np.sqrt(WEIGHTS[key]) * r for key, r in res.items()]
+    parts = [_SQRT_WEIGHTS[key] * r for key, r in res.items()]
     over = np.maximum(controls - 1.0, 0.0) + np.maximum(-controls, 0.0)
     parts.append(np.sqrt(BOUND_WEIGHT) * over)
     parts.append(np.sqrt(CONTROL_WEIGHT) * (controls - controls0[None]))

@@ -436,10 +436,13 @@ class PointRig:
         f = len(rows)
         worlds = self.worlds if len(self.worlds) == len(state.points) else self.worlds[[0]]
         worlds = np.broadcast_to(worlds, (len(state.points),) + worlds.shape[1:])[rows]
-        arm_deltas = inverse3(obj3) @ state.deltas[rows] @ obj3
-        gram = obj3.T @ obj3
-        if not np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12):
-            arm_deltas = _polar(arm_deltas)  # a non-uniformly scaled object: the nearest rotations
+        if np.array_equal(obj, np.eye(4)):
+            arm_deltas = state.deltas[rows]                 # the usual armature: world = armature space
+        else:
+            arm_deltas = inverse3(obj3) @ state.deltas[rows] @ obj3
+            gram = obj3.T @ obj3
+            if not np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12):
+                arm_deltas = _polar(arm_deltas)  # a non-uniformly scaled object: the nearest rotations
         mats = np.broadcast_to(np.eye(4), (f, len(skel), 4, 4)).copy()
         bones = np.array(self.bones, int)
         old_arm = obj_inv @ worlds[:, bones]
