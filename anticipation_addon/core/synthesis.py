@@ -104,20 +104,33 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+def _unit_quaternions(q: np.ndarray) -> np.ndarray:
+    """:func:`.rotations.normalise_quaternions` with fewer numpy calls (the same arithmetic)."""
+    q = np.asarray(q, dtype=float)
+    norm = np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    if norm.min(initial=1.0) > 0.0:
+        return q / norm
+    return normalise_quaternions(q)
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Spherical interpolation of unit quaternions (..., 4) with weights broadcast over (...)."""
-    q0 = normalise_quaternions(q0)
-    q1 = normalise_quaternions(q1)
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q0 = _unit_quaternions(q0)
+    q1 = _unit_quaternions(q1)
+    dot = np.einsum("...i,...i->...", q0, q1)[..., None]
     q1 = np.where(dot < 0, -q1, q1)
     dot = np.abs(dot)
     w = np.asarray(w, float)[..., None]
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    theta = np.arccos(np.minimum(dot, 1.0))
     s = np.sin(theta)
     small = s < 1e-6
-    a = np.where(small, 1.0 - w, np.sin((1.0 - w) * theta) / np.where(small, 1.0, s))
-    b = np.where(small, w, np.sin(w * theta) / np.where(small, 1.0, s))
-    return normalise_quaternions(a * q0 + b * q1)
+    if small.any():
+        a = np.where(small, 1.0 - w, np.sin((1.0 - w) * theta) / np.where(small, 1.0, s))
+        b = np.where(small, w, np.sin(w * theta) / np.where(small, 1.0, s))
+    else:
+        a = np.sin((1.0 - w) * theta) / s
+        b = np.sin(w * theta) / s
+    return _unit_quaternions(a * q0 + b * q1)
 
 
 def transport(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -744,17 +757,18 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
                 poles[c][s] = _lean_elbow(poles[c][s], unit(wrist_t[s] - (root + off0)), sweep)
     no_swivel = {s: np.zeros(k) for s in SIDES}
 
-    def evaluate(shift_xy: np.ndarray):
+    def evaluate(shift_xy: np.ndarray, points_only: bool = False):
+        # ``points_only``: no bone's rotation delta kept (track nothing), for a state only measured.
         return rig.evaluate(k, pelvis_offset=offset(shift_xy), wrist_targets=wrist_t, swivels=no_swivel,
                             arm_poles=poles["arm"], fix_feet=True, ankle_targets=ankle_t, outward=False,
-                            leg_poles=poles["leg"])
+                            leg_poles=poles["leg"], track=np.zeros(0, int) if points_only else None)
 
     # ---- 4. COM_des: the keys' COMs blended as the poses are, inside the support polygon until the
     # mocap first steps after the impact (from there the feet step as the mocap's do, and the COM moves
     # over them as the blend moves it).  The polygon changes at once where a heel or a toe leaves the
     # floor: the correction is spread over the neighbouring frames (the largest one near, then
     # smoothed), so the body does not jerk there; none on the key poses, faded in and out at the ends.
-    state = evaluate(np.zeros((k, 2)))
+    state = evaluate(np.zeros((k, 2)), points_only=True)
     des = np.einsum("n,knj->kj", weights, paths)
     max_h = CONTACT_HEIGHT_M / mpu
     polys = _polygons({s: state.points[:, fidx[s]] for s in SIDES}, ground, max_h)
@@ -796,6 +810,8 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
         slope = np.where(moved, np.clip(secant, 0.3 * frac, 1.5 * frac), slope)
         r = r_new
         iterations += 1
+    if iterations == 0:
+        state = evaluate(shift)      # the first state was evaluated for its points only
     for s in SIDES:
         _even_forearm_twist(rig, state, s, seg_idx, w)
     # A foot the mocap lifts for good (no landing before the return) hangs from its leg as the blend has
