@@ -13,6 +13,7 @@ from __future__ import annotations
 import bpy
 
 from . import operators, overlay, panels, properties
+from .adapters import analysis as _analysis
 from .adapters import hooks
 from .adapters import preview as _preview
 
@@ -36,6 +37,7 @@ def register() -> None:
     properties.register_properties()
     overlay.register()  # the threat path draw handler; a no-op in background mode
     _preview.register_handler()  # live preview (depsgraph_update_post); idle in background mode
+    _analysis.register_handlers()  # the analysis caches are cleared before a file loads
     hooks.install()  # the threat layer reads facing, floor and scale from the mapped rig
     if hasattr(bpy.utils, "register_cli_command"):
         _CLI_HANDLE = bpy.utils.register_cli_command("anticipation", _cli_execute)
@@ -48,6 +50,7 @@ def unregister() -> None:
         _CLI_HANDLE = None
     hooks.uninstall()
     _preview.unregister_handler()
+    _analysis.unregister_handlers()
     overlay.unregister()
     properties.unregister_properties()
     for cls in reversed(CLASSES):

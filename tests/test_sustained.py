@@ -14,6 +14,7 @@ import pytest
 from scipy.spatial import ConvexHull
 from test_rules import (
     CLIP_NAMES,
+    IMPACT_FRAMES,
     SWEEP_SIZES,
     SWEEP_SPEEDS,
     block_failures,
@@ -24,11 +25,15 @@ from test_rules import (
     head_turn_deg,
     lean_deg,
     line_distance,
+    make_threat,
     matrix_cases,
+    origination_world,
     report,
     size_sweep,
     speed_sweep,
 )
+
+from anticipation_addon.core import anticipation as ant
 
 pytest.importorskip("bpy")
 
@@ -245,3 +250,42 @@ def test_balance_errors_are_reported_and_finite():
     assert all(np.isfinite(v) and v >= 0 for v in values)
     rep = c.res.report(clip_data("cmu_02_01_walk").model)
     assert rep["iterations"] == b.iterations and rep["converged"] == b.success
+
+
+@pytest.mark.parametrize("name", CLIP_NAMES)
+def test_balance_search_reaches_the_optimum_a_careful_search_finds(name):
+    """Section IV: Eq. (1) after the search is within 10% of what a slow, careful bound-constrained search
+    (scipy's L-BFGS-B with central-difference gradients and tight tolerances) finds from the rule pose
+    and from the search's own answer, for the smallest and the largest threat: a beach ball starts with
+    reach and swivel on their upper bound, a medicine ball with turn and recoil there."""
+    from scipy.optimize import minimize
+
+    from anticipation_addon.core.balance import _stack, balance
+
+    clip = clip_data(name)
+    model = clip.model
+    frame = IMPACT_FRAMES[name][0]
+    i = clip.index(frame)
+    ahead = min(i + ant.lookahead_frames(clip.fps), len(clip.frames) - 1)
+    com_ahead = model.com(clip.world[ahead][None])[0]
+    problems = []
+    for size in (0.0, 1.0):
+        threat = make_threat(clip, frame, 0.0, 5.0, size, 26.0)
+        prob = ant.balance_problem(model, origination_world(clip, frame), threat, com_ahead, clip.ground)
+        x0 = prob.x0
+        prob.evaluate(x0[None])          # the rule pose first: what Eq. (1) holds the hands and torso to
+
+        def eq1(x: np.ndarray, prob=prob, x0=x0) -> float:
+            x = np.asarray(x, float)
+            return float(np.sum(_stack(prob.evaluate(x[None]), x[None, 3:], x0[3:]) ** 2))
+
+        ours = balance(prob.evaluate, x0)
+        bounds = [(None, None)] * 3 + [(0.0, 1.0)] * 7
+        careful = min(minimize(eq1, start, method="L-BFGS-B", jac="3-point", bounds=bounds,
+                               options={"ftol": 1e-13, "gtol": 1e-10, "maxiter": 400}).fun
+                      for start in (x0, np.clip(ours.x, [-np.inf] * 3 + [0.0] * 7, [np.inf] * 3 + [1.0] * 7)))
+        got = eq1(ours.x)
+        if not got <= 1.10 * careful + 1e-4:
+            problems.append(f"size {size}: Eq. (1) {got:.4f} after the search, {careful:.4f} by a careful "
+                            f"search")
+    assert not problems, "; ".join(problems)

@@ -245,14 +245,16 @@ def _rotation_values(pose: PoseChannels, bones: np.ndarray, mode: str, source: P
     vals = np.array(raw[:, bones], dtype=float)
     changed = np.any(pose.rotation[:, bones] != source.rotation[:, bones], axis=(1, 2))
     edges = np.flatnonzero(np.diff(np.concatenate([[0], changed.astype(np.int8), [0]])))
+    whole = np.zeros(len(bones), bool)     # bones converted over the whole clip instead
     for a, b in zip(edges[::2], edges[1::2], strict=True):      # runs of changed frames [a, b)
         conv = from_quaternions(pose.rotation[a:b, bones], mode, previous=vals[a - 1] if a > 0 else None)
         if b < len(vals):   # the converted run must meet the source's values again (no wrap, no sign flip)
-            meets = (np.all(np.abs(conv[-1] - vals[b]) <= np.pi) if mode in EULER_MODES
-                     else np.all(np.sum(conv[-1] * vals[b], axis=-1) >= 0.0))
-            if not meets:
-                return from_quaternions(pose.rotation[:, bones], mode)
+            meets = (np.all(np.abs(conv[-1] - vals[b]) <= np.pi, axis=-1) if mode in EULER_MODES
+                     else np.sum(conv[-1] * vals[b], axis=-1) >= 0.0)
+            whole |= ~meets
         vals[a:b] = conv
+    if whole.any():   # where the source itself jumps right after the window: convert that bone throughout
+        vals[:, whole] = from_quaternions(pose.rotation[:, bones[whole]], mode)
     return vals
 
 
@@ -274,11 +276,12 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     keyframe type (``Keyframe.type`` enum values) of each frame's keys, on every curve (default
     'KEYFRAME').  ``skel``: the armature's skeleton when the caller already has it.  ``unkeyed``
     (bone -> channels, as :func:`read_pose_channels` reports them missing) and ``source`` (the pose read
-    from the source action on the same frames): a channel the source does not key and ``pose`` leaves
-    as the source reads it (to float rounding) is not written, so the new action animates what the
-    source animates and what the caller changed, and Blender evaluates the rest as it did (a BVH clip's
-    constant scale and non-root location curves are left out).  ``source_values``: the source's sampled
-    values (:func:`sample_pose_channels`) on the same frames as ``source``; on the frames where ``pose``
+    from the source action on the same frames): a channel the source does not key, that ``pose`` leaves
+    as the source reads it (to float rounding) and that the pose bone holds now is not written, so the
+    new action animates what the source animates and what the caller changed, and Blender shows the
+    rest as it did (a BVH clip's constant scale and non-root location curves are left out).
+    ``source_values``: the source's sampled values (:func:`sample_pose_channels`) on the same frames as
+    ``source``; on the frames where ``pose``
     equals ``source`` the rotation keys then take the source's own values (byte for byte what it keyed,
     and no conversion), and only the frames in between are converted, continuous with them.
     Section III-B.
@@ -325,8 +328,20 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
         same["location"] = np.all(np.abs(pose.location - source.location) <= loc_tol, axis=(0, 2))
         same["scale"] = np.all(np.abs(pose.scale - source.scale) <= 1e-6, axis=(0, 2))
 
+    def shows(bone: str, i: int, channel: str) -> bool:
+        """Does the pose bone hold the source's value now (what Blender shows for an unkeyed channel)?"""
+        pb = obj.pose.bones[bone]
+        if channel == "rotation":
+            mode = pb.rotation_mode
+            cur = to_quaternions(np.array(getattr(pb, _ROTATION_PROP[mode][0]), float), mode)
+            return bool(abs(float(np.dot(cur, source.rotation[0, i]))) >= 1.0 - 1e-9)
+        tol = 1e-6 if channel == "scale" else loc_tol
+        now = np.array(getattr(pb, channel), float)
+        return bool(np.all(np.abs(now - getattr(source, channel)[0, i]) <= tol))
+
     def unchanged(bone: str, i: int, channel: str) -> bool:
-        return bool(same) and channel in unkeyed.get(bone, ()) and bool(same[channel][i])
+        return (bool(same) and channel in unkeyed.get(bone, ()) and bool(same[channel][i])
+                and shows(bone, i, channel))
 
     if source is not None and len(source.frames) != len(pose.frames):
         raise ValueError("source and pose must be read on the same frames")

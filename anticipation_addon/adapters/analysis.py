@@ -132,7 +132,9 @@ def analyse_reusing(obj: bpy.types.Object, scene: bpy.types.Scene, action: bpy.t
     hit = _SOURCES.get(key)
     if (hit is not None and hit.pointers == pointers and hit.settings == settings and hit.fps == fps
             and hit.role_map == role_map and _same_skeleton(hit.skel, skel) and hit.sampled.same(sampled)):
-        return hit.analysis, True
+        # The same data, seen through this call's Python objects (an undo or a file load makes new ones).
+        data = dataclasses.replace(hit.analysis.data, action=action)
+        return dataclasses.replace(hit.analysis, obj=obj, data=data), True
     analysis = _measure(obj, skel, role_map, action_data(action, sampled, skel, scene))
     _SOURCES.pop(key, None)
     while len(_SOURCES) >= _SOURCES_MAX:
@@ -275,3 +277,24 @@ def clear_cache() -> None:
     """Forget every cached analysis (:func:`cached_analysis` and :func:`analyse_reusing`)."""
     _CACHE.clear()
     _SOURCES.clear()
+
+
+@bpy.app.handlers.persistent
+def _on_load_pre(*_args) -> None:
+    """A file is about to load: nothing cached from this one may be used with the next."""
+    clear_cache()
+
+
+def register_handlers() -> None:
+    """Clear the caches before every file load (``load_pre``)."""
+    if _on_load_pre not in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.append(_on_load_pre)
+
+
+def unregister_handlers() -> None:
+    """Remove the handler (and copies left by an earlier load of this module); clear the caches."""
+    for h in list(bpy.app.handlers.load_pre):
+        if h is _on_load_pre or (getattr(h, "__name__", "") == _on_load_pre.__name__
+                                 and getattr(h, "__module__", "") == __name__):
+            bpy.app.handlers.load_pre.remove(h)
+    clear_cache()

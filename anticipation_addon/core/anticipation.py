@@ -18,6 +18,7 @@ quantities (threat radius, brace offset, clearances).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -438,19 +439,29 @@ class SustainedResult:
         }
 
 
-@single_blas_thread
-def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat,
-                   com_lookahead: np.ndarray, ground: float) -> SustainedResult:
-    """The balanced sustained pose for ``threat`` from the origination pose (Sections III-C and IV).
+@dataclass
+class BalanceProblem:
+    """Eq. (1) for one threat on one frame, as the balance search sees it (Section IV).
 
-    Args:
-        model: the rig model.
-        world: (B, 4, 4) world matrices of the origination pose (both feet planted).
-        channels: its local channels (F = 1), for the bones the rules do not touch.
-        threat: the threat (world units for the collision point, metres and seconds otherwise).
-        com_lookahead: (3,) COM of the look-ahead mocap frame (Section IV).
-        ground: floor height (world units).
+    ``evaluate(X)`` takes (K, 10) candidates (pelvis offset in 0.1 m, then the seven control terms) and
+    returns the residuals of each term; its first call must have the rule pose ``x0`` as its first row
+    (that is what the hands, torso and pelvis height are held to).
     """
+
+    rig: PointRig
+    setup: ThreatSetup
+    fast: RuleRig
+    x0: np.ndarray
+    controls0: Controls
+    com_des: np.ndarray
+    polygon: np.ndarray
+    evaluate: Callable[[np.ndarray], dict[str, np.ndarray]]
+    first: dict
+
+
+def balance_problem(model: RigModel, world: np.ndarray, threat: Threat, com_lookahead: np.ndarray,
+                    ground: float) -> BalanceProblem:
+    """The balance search's problem for ``threat`` on the origination pose ``world`` (Section IV)."""
     mpu = model.metres_per_unit
     rig = point_rig(model, world)
     setup = threat_setup(threat, model, rig)
@@ -461,7 +472,6 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
     fast = RuleRig(rig, setup, rig_com_weights(rig, model), lambda role: _present(rig, role), torso_bones,
                    mpu)
     max_h = CONTACT_HEIGHT_M / mpu
-    feet_idx = np.concatenate([foot_point_indices(rig)[s] for s in SIDES])
     base_state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
     poly = polygon_of(rig, base_state, 0, ground, max_h)   # the feet stay where they are
     # COM_des: the look-ahead COM braced toward the threat, kept inside the support polygon.
@@ -476,11 +486,31 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
             # The search's first batch starts with the rule pose itself (x0): what Eq. (1) holds on to.
             first["pose"] = pose
             first["targets"] = Targets(com_des=des, wrists={s: w[0] for s, w in pose.wrists.items()},
-                                       torso=pose.torso[0], pelvis_z=float(pose.pelvis_z[0]),
-                                       feet=rig.positions[feet_idx])
+                                       torso=pose.torso[0], pelvis_z=float(pose.pelvis_z[0]))
         return rule_residuals(pose, first["targets"], mpu)
 
-    result = balance(evaluate, x0)
+    return BalanceProblem(rig=rig, setup=setup, fast=fast, x0=x0, controls0=c0, com_des=des, polygon=poly,
+                          evaluate=evaluate, first=first)
+
+
+@single_blas_thread
+def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat,
+                   com_lookahead: np.ndarray, ground: float) -> SustainedResult:
+    """The balanced sustained pose for ``threat`` from the origination pose (Sections III-C and IV).
+
+    Args:
+        model: the rig model.
+        world: (B, 4, 4) world matrices of the origination pose (both feet planted).
+        channels: its local channels (F = 1), for the bones the rules do not touch.
+        threat: the threat (world units for the collision point, metres and seconds otherwise).
+        com_lookahead: (3,) COM of the look-ahead mocap frame (Section IV).
+        ground: floor height (world units).
+    """
+    problem = balance_problem(model, world, threat, com_lookahead, ground)
+    rig, setup, fast, x0, c0 = problem.rig, problem.setup, problem.fast, problem.x0, problem.controls0
+    des, poly, first = problem.com_des, problem.polygon, problem.first
+    mpu = model.metres_per_unit
+    result = balance(problem.evaluate, x0)
     active = first["pose"].active
     com0 = first["pose"].com[0]
     state1 = fast.state(result.x[None])
@@ -507,6 +537,7 @@ class _RulePose:
         self.args = (rig, model, setup, x0, active, channels)
         self.value: tuple[PoseChannels, dict[str, np.ndarray]] | None = None
 
+    @single_blas_thread
     def get(self) -> tuple[PoseChannels, dict[str, np.ndarray]]:
         if self.value is None:
             rig, model, setup, x0, active, channels = self.args

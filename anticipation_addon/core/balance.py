@@ -1,4 +1,4 @@
-"""Balance of the sustained pose: a BFGS search over ten degrees of freedom (Section IV).
+"""Balance of the sustained pose: a bound-constrained BFGS search over ten degrees of freedom (Section IV).
 
 The rules may leave the character out of balance.  The search moves the projected centre of mass
 ``COM_cur`` toward ``COM_des`` (a look-ahead mocap frame's COM shifted toward the threat to brace for
@@ -18,7 +18,8 @@ Choices the paper leaves open, stated here:
   ``err_pelvisHt`` the squared pelvis height change in metres, ``err_footPos`` the squared foot point
   displacements in metres (zero while the leg IK reaches).
 * Weights (:data:`WEIGHTS`) make one centimetre of balance error cost as much as about three of hand
-  displacement; control terms outside 0..1 are penalised.
+  displacement; the control terms stay within 0..1 (L-BFGS-B's bounds; a penalty beyond them is only a
+  guard).
 * The gradient is a forward difference evaluated for all ten coordinates in one batch (the pose model
   is vectorised, so 11 candidates cost about as much as one).  One Gauss-Newton step from the rule
   pose comes first, then scipy's L-BFGS-B (BFGS with the control terms' 0..1 bounds) on coordinates
@@ -37,8 +38,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
-
-from .pose import PoseState
 
 #: Weights of Eq. (1)'s terms (the paper sums them; their units differ, so we weigh them).
 WEIGHTS: dict[str, float] = {"bal": 100.0, "handPos": 10.0, "torsoOrient": 1.0, "pelvisHt": 20.0,
@@ -63,7 +62,6 @@ class Targets:
     wrists: dict[str, np.ndarray]  # side -> (3,) rule-pose wrist positions
     torso: np.ndarray              # (T, 3, 3) rule-pose world rotation deltas of the torso bones
     pelvis_z: float
-    feet: np.ndarray               # (M, 3) origination foot points
 
 
 @dataclass
@@ -88,29 +86,13 @@ def _torso_residual(torso: np.ndarray, deltas: np.ndarray) -> np.ndarray:
     return (skew / w[..., None]).reshape(len(deltas), -1)
 
 
-def residuals(state: PoseState, com: np.ndarray, targets: Targets, wrist_idx: dict[str, int],
-              torso_slots: np.ndarray, pelvis_idx: int, feet_idx: np.ndarray,
-              metres_per_unit: float) -> dict[str, np.ndarray]:
-    """The residual vectors (K, R_i) of Eq. (1)'s five terms, in metres and (about) radians.
+def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, np.ndarray]:
+    """The residual vectors (K, R_i) of Eq. (1)'s five terms for a :class:`.rulerig.RulePose`, in metres
+    and (about) radians.
 
     Each term of Eq. (1) is the sum of squares of its residuals: the COM's horizontal offset, the wrist
     offsets, twice the vector part of each torso bone's rotation relative to the rule pose (its squared
-    norm is ``3 - trace``, about the squared angle), the pelvis height change and the foot point offsets.
-    """
-    mpu = metres_per_unit
-    pts = state.points
-    k = len(pts)
-    bal = (com[:, :2] - targets.com_des[None, :2]) * mpu
-    hand = [(pts[:, i] - targets.wrists[side][None]) * mpu for side, i in wrist_idx.items()]
-    pel = ((pts[:, pelvis_idx, 2] - targets.pelvis_z) * mpu)[:, None]
-    foot = ((pts[:, feet_idx] - targets.feet[None]) * mpu).reshape(k, -1)
-    return {"bal": bal, "handPos": np.concatenate(hand, axis=1) if hand else np.zeros((k, 0)),
-            "torsoOrient": _torso_residual(targets.torso, state.deltas[:, torso_slots]), "pelvisHt": pel,
-            "footPos": foot}
-
-
-def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, np.ndarray]:
-    """:func:`residuals` of a :class:`.rulerig.RulePose` (the balance search's pose model).
+    norm is ``3 - trace``, about the squared angle), the pelvis height change and the foot offsets.
 
     The feet move rigidly with their ankles, so each foot's contact points share one offset: its
     residual is that offset times the square root of the number of points (the same sum of squares and
@@ -164,26 +146,32 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     """
     x0 = np.asarray(x0, float)
     n = len(x0)
-    steps = np.eye(n) * eps
     count = {"evals": 0}
     c0 = x0[3:]
 
     seen: dict[bytes, dict[str, np.ndarray]] = {}  # the terms at each centre evaluated, to reuse
 
-    def batch(x: np.ndarray) -> np.ndarray:
-        xs = np.vstack([x[None], x[None] + steps])
+    def batch(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The weighted residuals (1 + n, R) at ``x`` and at its forward steps, and the steps (n,).
+
+        A control term within ``eps`` of its upper bound steps backwards: the pose model clips the
+        controls to 0..1, so a step past 1 would see no change and hide the term from the search.
+        """
+        h = np.full(n, eps)
+        h[3:] = np.where(x[3:] + eps > 1.0, -eps, eps)
+        xs = np.vstack([x[None], x[None] + np.diag(h)])
         count["evals"] += 1
         terms = evaluate(xs)
         seen[np.asarray(x, float).tobytes()] = {k: v[:1] for k, v in terms.items()}
-        return _stack(terms, xs[:, 3:], c0)
+        return _stack(terms, xs[:, 3:], c0), h
 
     def terms_at(x: np.ndarray) -> dict[str, float]:
         hit = seen.get(np.asarray(x, float).tobytes())
         return _terms(hit if hit is not None else evaluate(np.asarray(x, float)[None]))
 
-    r0 = batch(x0)
+    r0, h0 = batch(x0)
     f0 = float(np.sum(r0[0] ** 2))
-    jac = ((r0[1:n + 1] - r0[:1]) / eps).T     # (R, n)
+    jac = ((r0[1:n + 1] - r0[:1]) / h0[:, None]).T     # (R, n)
     hess = jac.T @ jac
     evals, evecs = np.linalg.eigh(hess)
     evals = np.maximum(evals, 1e-6 * max(float(evals.max()), 1e-12))
@@ -191,21 +179,20 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     # Gauss-Newton's step from the rule pose.
     start = x0 - (evecs / evals) @ evecs.T @ (jac.T @ r0[0])
     start[3:] = np.clip(start[3:], 0.0, 1.0)
-    first = {"x": x0, "r": r0, "f": f0}
-    r_gn = batch(start)
+    first = {"x": x0, "r": (r0, h0), "f": f0}
+    r_gn, h_gn = batch(start)
     f_gn = float(np.sum(r_gn[0] ** 2))
     if f_gn < f0:
-        first = {"x": start, "r": r_gn, "f": f_gn}
+        first = {"x": start, "r": (r_gn, h_gn), "f": f_gn}
     scale = np.sqrt(np.maximum(np.diag(hess), 1e-6 * max(float(np.diag(hess).max()), 1e-12)))
-    cache = {first["x"].tobytes(): first["r"]}
+    y_first = first["x"] * scale
+    cache = {y_first.tobytes(): first["r"]}        # keyed on the optimiser's own coordinates
 
     def fun(y: np.ndarray) -> tuple[float, np.ndarray]:
-        x = y / scale
-        r = cache.pop(x.tobytes(), None)
-        if r is None:
-            r = batch(x)
+        hit = cache.pop(np.asarray(y, float).tobytes(), None)
+        r, h = hit if hit is not None else batch(y / scale)
         tot = np.sum(r * r, axis=1)
-        return float(tot[0]), (tot[1:n + 1] - tot[0]) / eps / scale
+        return float(tot[0]), (tot[1:n + 1] - tot[0]) / h / scale
 
     last = {"f": first["f"], "stalled": False}
 
@@ -221,7 +208,8 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
     bounds = [(None, None)] * 3 + [(0.0, s) for s in scale[3:]]
     x, nit = first["x"], 1
     for _attempt in range(3):
-        res = minimize(fun, x * scale, jac=True, method="L-BFGS-B", bounds=bounds, callback=stop_when_flat,
+        res = minimize(fun, y_first if x is first["x"] else x * scale, jac=True, method="L-BFGS-B",
+                       bounds=bounds, callback=stop_when_flat,
                        options={"maxiter": max_iter, "gtol": gtol, "ftol": 1e-12})
         nit += int(res.nit)
         if float(res.fun) <= first["f"]:   # never worse than where the search started

@@ -86,7 +86,7 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _polar(m: np.ndarray) -> np.ndarray:
+def nearest_rotations(m: np.ndarray) -> np.ndarray:
     """The nearest rotation to each 3x3 matrix (polar decomposition through the SVD)."""
     u, _, vt = np.linalg.svd(m)
     r = u @ vt
@@ -256,8 +256,8 @@ class PointRig:
             elbow_flex: side -> (K,) extra elbow flexion (radians) about the elbow's hinge axis (startle).
             outward: swivels are "outward positive" on both sides (Block); False takes them as measured by
                 :func:`.ik.swivel_angle` about the shoulder-to-wrist axis (synthesis interpolates those).
-            keep_reach: lower the body (all but the feet) where a leg could not reach its ankle, so the
-                feet stay exactly where they are (the balance search uses it: Section IV's fixed feet).
+            keep_reach: lower the body (the feet too; the leg chains put them back) where a leg could not
+                reach its ankle, so the feet stay exactly where they are (Section IV's fixed feet).
             leg_poles: side -> (K, 3) the direction each knee points to off its hip-ankle line (default:
                 where it points now).
             track: slots (of :attr:`bones`) whose world rotation deltas to keep, in that order, in the
@@ -442,7 +442,7 @@ class PointRig:
             arm_deltas = inverse3(obj3) @ state.deltas[rows] @ obj3
             gram = obj3.T @ obj3
             if not np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12):
-                arm_deltas = _polar(arm_deltas)  # a non-uniformly scaled object: the nearest rotations
+                arm_deltas = nearest_rotations(arm_deltas)  # a non-uniformly scaled object
         mats = np.broadcast_to(np.eye(4), (f, len(skel), 4, 4)).copy()
         bones = np.array(self.bones, int)
         old_arm = obj_inv @ worlds[:, bones]

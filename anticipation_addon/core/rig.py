@@ -444,7 +444,7 @@ class Support:
     planted: dict[str, np.ndarray]
     foot_points: dict[str, np.ndarray]
     contact_height: float
-    metres_per_unit: float = 1.0
+    metres_per_unit: float
     _margin: np.ndarray | None = field(default=None, repr=False)
 
     @property

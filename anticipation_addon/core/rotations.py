@@ -5,8 +5,8 @@ bone's rotation in its own mode: a quaternion, an axis-angle, or an Euler triple
 orders.  This module converts between those modes and unit quaternions ``(w, x, y, z)``, vectorised over
 any leading dimensions (frames, bones).  The Euler and quaternion closed forms are numpy (scipy's
 ``Rotation.from_euler`` and ``from_quat`` cost about 1 µs per rotation, which dominated reading and
-writing actions); the tests check them against :mod:`scipy.spatial.transform` and ``mathutils``, and
-matrices go back to quaternions through scipy's ``Rotation.from_matrix``.
+writing actions); the tests check them against :mod:`scipy.spatial.transform` and ``mathutils``.
+Matrices go back to quaternions in closed form too (:func:`matrices_to_quaternions`).
 
 Conventions, checked against ``mathutils`` and Blender's evaluated pose bones:
 
@@ -21,7 +21,6 @@ Conventions, checked against ``mathutils`` and Blender's evaluated pose bones:
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .skeleton import EULER_MODES, ROTATION_MODES
 
@@ -116,11 +115,6 @@ def matrices_to_quaternions(m: np.ndarray) -> np.ndarray:
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 0] < 0.0] *= -1.0
     return q.reshape(shape + (4,))
-
-
-def _from_scipy(rot: Rotation, shape: tuple[int, ...]) -> np.ndarray:
-    xyzw = rot.as_quat()
-    return np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1).reshape(shape + (4,))
 
 
 def to_quaternions(values: np.ndarray, mode: str) -> np.ndarray:

@@ -2,8 +2,8 @@
 
 :func:`.anticipation.rules_pose` evaluates the rules (Section III-C) with a :class:`.pose.PointRig`, which
 moves every point of the rig through every joint rotation and IK chain in turn.  The balance search
-evaluates that pose a dozen times per threat (each time for 21 candidates: the centre and the central
-differences of the ten degrees of freedom), and live preview repeats the search whenever the threat
+evaluates that pose about six times per threat (each time for 11 candidates: the centre and a forward
+step of each of the ten degrees of freedom), and live preview repeats the search whenever the threat
 moves, so the search needs the same pose for far fewer numpy calls.  :class:`RuleRig` gets it from the
 structure of the rules:
 
@@ -105,7 +105,7 @@ class RuleRig:
         # The rig's groups do not depend on the threat: built once per rig (live preview re-solves the
         # same frame for every move of the threat).
         cache = rig.__dict__.setdefault("_rulerig_structure", {})
-        key = tuple(int(b) for b in torso_bones)
+        key = (tuple(int(b) for b in torso_bones), np.asarray(weights, float).tobytes())
         struct = cache.get(key)
         if struct is None:
             self._structure(rig, weights, present, torso_bones)
@@ -226,8 +226,7 @@ class RuleRig:
         self.ankles0 = ankles0
         self.torso_groups = np.array([self.group_of_bone[b] for b in torso_bones], int)
         self.reach = np.array([0.999 * sum(rig.leg_lengths[s]) for s in SIDES])
-        self.arm_reach = {s: float(sum(rig.arm_lengths[s])) for s in SIDES}
-        self.arm_lengths2 = np.array([self.arm_reach[s] for s in SIDES])
+        self.arm_lengths2 = np.array([float(sum(rig.arm_lengths[s])) for s in SIDES])
         self.shoulder_cols = np.array([self.col["shoulder_l"], self.col["shoulder_r"]])
         self._chain_cache: dict[tuple[str, ...], dict[str, np.ndarray]] = {}
 

@@ -45,7 +45,7 @@ import numpy as np
 from .anticipation import AnticipationPoses, clamp_into_polygon, com_weights, foot_point_indices
 from .contact import polygon_margins, support_polygon
 from .fk import world_matrices
-from .pose import SIDES, PointRig
+from .pose import SIDES, PointRig, nearest_rotations
 from .rig import RigModel
 from .rotations import (
     matrices_to_quaternions,
@@ -533,8 +533,13 @@ def _even_forearm_twist(rig: PointRig, state, side: str, seg_idx: np.ndarray, w:
 
 
 def _unit_columns(m: np.ndarray) -> np.ndarray:
-    """3x3 matrices (..., 3, 3) with unit columns (a scaled rotation made a rotation)."""
-    return m / np.linalg.norm(m, axis=-2, keepdims=True)
+    """3x3 matrices (..., 3, 3) made rotations: unit columns for a uniformly scaled rotation, the nearest
+    rotation (polar decomposition) where the columns are not orthogonal (a non-uniformly scaled object)."""
+    u = m / np.linalg.norm(m, axis=-2, keepdims=True)
+    gram = np.swapaxes(u, -1, -2) @ u
+    if np.allclose(gram, np.eye(3), atol=1e-9):
+        return u
+    return nearest_rotations(m.reshape(-1, 3, 3)).reshape(m.shape)
 
 
 def _hang_foot(rig: PointRig, state, side: str, amount: np.ndarray) -> None:

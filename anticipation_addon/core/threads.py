@@ -30,12 +30,18 @@ _controller = None
 def _get_controller():
     global _controller
     if _controller is None and ThreadpoolController is not None:
-        _controller = ThreadpoolController()   # finds the BLAS libraries loaded so far (a few ms, once)
-    return _controller
+        try:
+            _controller = ThreadpoolController()   # finds the BLAS libraries loaded so far (a few ms, once)
+        except Exception:  # noqa: BLE001 - an unusual BLAS build must not stop the solve
+            _controller = False
+    return _controller or None
 
 
 def single_blas_thread(fn: F) -> F:
-    """Decorator: run ``fn`` with one BLAS thread (re-entrant; a no-op without threadpoolctl)."""
+    """Decorator: run ``fn`` with one BLAS thread (re-entrant; a no-op without threadpoolctl).
+
+    The limit is process-wide: the add-on runs its solves on Blender's main thread, one at a time.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
