@@ -87,3 +87,65 @@ def test_rigid_group_model_gives_the_rules_pose(name, frame):
             if not d <= ROT_TOL:
                 problems.append(f"{label}: {what} rotation differs by {d:.2e}")
     assert not problems, "; ".join(problems)
+
+
+def _variant(role_map: dict, variant: str) -> dict:
+    """A role map with optional roles dropped or folded into another role's bones (another rig's mapping)."""
+    rm = {k: list(v) for k, v in role_map.items()}
+    if variant == "no waist":
+        rm.pop("waist", None)
+    elif variant == "no neck":
+        rm.pop("neck", None)
+    elif variant == "no clavicles":
+        rm.pop("clavicle_l", None)
+        rm.pop("clavicle_r", None)
+    elif variant == "back over two bones":   # the waist's bone shares the back's rotation
+        rm["back"] = rm["back"] + rm.pop("waist")
+    elif variant == "head over two bones":   # the neck's bone shares the head's rotation
+        rm["head"] = rm["head"] + rm.pop("neck")
+    return rm
+
+
+VARIANTS = ("no waist", "no neck", "no clavicles", "back over two bones", "head over two bones")
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_rigid_group_model_gives_the_rules_pose_on_other_role_maps(variant):
+    """The same agreement on rigs mapped with fewer optional roles, or several bones to one role."""
+    from anticipation_addon.core.rig import RigModel
+
+    name = "cmu_131_01_start_walk_stop_3dsmax"
+    clip = clip_data(name)
+    base = clip.model
+    rm = _variant(base.role_map, variant)
+    model = RigModel.build(base.skeleton, rm, character_height=base.height_m, total_mass=base.total_mass,
+                           reference=clip.world[::20])
+    frame = IMPACT_FRAMES[name][0]
+    w = origination_world(clip, frame)
+    facing, left = character_axes(model, w)
+    head = model.points(w[None])["head"][0]
+    rng = np.random.default_rng(11)
+    problems = []
+    for az, size in ((0.0, 0.5), (60.0, 0.9), (-40.0, 0.0), (170.0, 0.6)):
+        frm = th.aim_direction(az, 5.0, facing, left)
+        threat = th.Threat(collision_point=head + frm * 0.25 / model.metres_per_unit, direction=-frm,
+                           speed=26.0, radius=th.radius_from_size(size), mass=th.mass_from_size(size),
+                           size=size, metres_per_unit=model.metres_per_unit)
+        rig = ant.point_rig(model, w)
+        setup = ant.threat_setup(threat, model, rig)
+        c0 = rules.initial_controls(setup.speed, setup.size, from_behind=setup.from_behind)
+        x0 = np.concatenate([np.zeros(3), c0.as_array()])
+        xs = np.vstack([x0, x0 + rng.normal(0.0, 0.3, (7, 10)) * np.r_[0.5, 0.5, 0.5, np.ones(7)]])
+        torso = [rig.skel.index(rig.role_map[r][0]) for r in ant.TORSO_ROLES if r in rig.role_map]
+        fast = RuleRig(rig, setup, ant.com_weights(rig, model), lambda r, rig=rig: ant._present(rig, r),
+                       torso, model.metres_per_unit)
+        got = fast.evaluate(xs)
+        ref, active = ant.rules_pose(rig, model, setup, xs)
+        state = fast.state(xs)
+        d_pts = np.abs(state.points - ref.points).max() * model.metres_per_unit
+        d_rot = np.abs(state.deltas - ref.deltas).max()
+        d_com = np.abs(got.com - ant.com_of(rig, model, ref)).max() * model.metres_per_unit
+        if got.active != active or not (d_pts <= POS_TOL_M and d_rot <= ROT_TOL and d_com <= POS_TOL_M):
+            problems.append(f"az {az:+.0f} size {size}: arms {got.active} vs {active}, points {d_pts:.1e} m, "
+                            f"rotations {d_rot:.1e}, COM {d_com:.1e} m")
+    assert not problems, f"{variant}: " + "; ".join(problems)
