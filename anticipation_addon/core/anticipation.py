@@ -178,27 +178,22 @@ def clamp_into_polygon(p: np.ndarray, poly: np.ndarray, margin: float) -> np.nda
     off = np.sum(n_in * poly, axis=1) + margin                   # n . x >= off inside the shrunk polygon
     if np.all(n_in @ p >= off - 1e-12):
         return p
-    # Vertices of the shrunk polygon: intersections of consecutive offset lines.
-    verts = []
-    for i in range(len(poly)):
-        j = (i - 1) % len(poly)
-        a = np.array([n_in[j], n_in[i]])
-        if abs(np.linalg.det(a)) < 1e-12:
-            continue
-        verts.append(np.linalg.solve(a, [off[j], off[i]]))
-    verts = np.array(verts)
+    # Vertices of the shrunk polygon: intersections of consecutive offset lines (2x2 systems in closed form).
+    prev = np.roll(np.arange(len(poly)), 1)
+    a0, a1 = n_in[prev], n_in           # each system: [n_prev; n_i] x = [off_prev; off_i]
+    det = a0[:, 0] * a1[:, 1] - a0[:, 1] * a1[:, 0]
+    ok = np.abs(det) >= 1e-12
+    rhs0, rhs1 = off[prev], off
+    verts = np.stack([(rhs0 * a1[:, 1] - a0[:, 1] * rhs1), (a0[:, 0] * rhs1 - rhs0 * a1[:, 0])], axis=1)
+    verts = verts[ok] / det[ok, None]
     if len(verts) < 3 or not np.all(verts @ n_in.T >= off[None] - 1e-9 * max(1.0, np.abs(off).max())):
         return poly.mean(axis=0)  # the margin swallows the polygon: use its centre
-    best, dbest = p, np.inf
-    for i in range(len(verts)):
-        a, b = verts[i], verts[(i + 1) % len(verts)]
-        ab = b - a
-        t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-300), 0.0, 1.0)
-        q = a + t * ab
-        d = np.linalg.norm(p - q)
-        if d < dbest:
-            best, dbest = q, d
-    return best
+    # The nearest point of the shrunk polygon's boundary.
+    va, vb = verts, np.roll(verts, -1, axis=0)
+    ab = vb - va
+    t = np.clip(np.sum((p - va) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-300), 0.0, 1.0)
+    q = va + t[:, None] * ab
+    return q[int(np.argmin(np.linalg.norm(p - q, axis=1)))]
 
 
 # ----------------------------------------------------------------------------------------------------
