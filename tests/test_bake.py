@@ -466,3 +466,21 @@ def test_bake_again_after_undo(addon):
     assert bpy.ops.anticipation.bake("EXEC_DEFAULT", True) == {"FINISHED"}
     arm = bpy.data.objects[arm_name]
     _assert_same_keys(keys, action_keys(arm.animation_data.action, arm))
+
+
+def test_loading_a_file_forgets_the_cached_analyses(addon, tmp_path):
+    """An analysis kept for re-baking belongs to its file: loading another file (or the same one again)
+    clears the cache, so the next bake reads afresh instead of reusing data of the closed file."""
+    from anticipation_addon.adapters import analysis
+
+    arm = import_clip(CMU)
+    scene = bpy.context.scene
+    thr = create_threat(arm, scene, frame=95, startle=False, name="ball")
+    bake_threat(thr, scene)
+    assert analysis._SOURCES, "a bake keeps its analysis for the next one"
+    path = tmp_path / "baked.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    assert not analysis._SOURCES and not analysis._CACHE
+    thr = bpy.data.objects["ball"]
+    assert bake_threat(thr, bpy.context.scene).report["read_reused"] is False
