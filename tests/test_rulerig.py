@@ -31,6 +31,21 @@ THREATS = (("head", 0.0, 5.0, 0.5), ("head", 70.0, -10.0, 0.9), ("head", -45.0, 
            ("head", 170.0, 0.0, 0.6), ("chest", 20.0, 0.0, 0.5), ("pelvis", -30.0, 0.0, 0.4))
 
 
+def _both(model, w, threat, rng, n: int):
+    """The rule pose of the rule controls and ``n`` scattered candidates, by RuleRig and by rules_pose."""
+    rig = ant.point_rig(model, w)
+    setup = ant.threat_setup(threat, model, rig)
+    c0 = rules.initial_controls(setup.speed, setup.size, from_behind=setup.from_behind)
+    x0 = np.concatenate([np.zeros(3), c0.as_array()])
+    xs = np.vstack([x0, x0 + rng.normal(0.0, 0.3, (n, 10)) * np.r_[0.5, 0.5, 0.5, np.ones(7)]])
+    torso = [rig.skel.index(rig.role_map[r][0]) for r in ant.TORSO_ROLES if r in rig.role_map]
+    fast = RuleRig(rig, setup, ant.com_weights(rig, model), lambda r: ant._present(rig, r), torso,
+                   model.metres_per_unit)
+    got = fast.evaluate(xs)
+    ref, active = ant.rules_pose(rig, model, setup, xs)
+    return rig, torso, fast, xs, got, ref, active
+
+
 def _cases():
     for name in CLIP_NAMES:
         yield pytest.param(name, IMPACT_FRAMES[name][0], id=f"{name}-{IMPACT_FRAMES[name][0]}")
@@ -53,16 +68,7 @@ def test_rigid_group_model_gives_the_rules_pose(name, frame):
         threat = th.Threat(collision_point=target, direction=-frm, speed=26.0,
                            radius=th.radius_from_size(size), mass=th.mass_from_size(size), size=size,
                            target_region=region, metres_per_unit=mpu)
-        rig = ant.point_rig(model, w)
-        setup = ant.threat_setup(threat, model, rig)
-        c0 = rules.initial_controls(setup.speed, setup.size, from_behind=setup.from_behind)
-        x0 = np.concatenate([np.zeros(3), c0.as_array()])
-        xs = np.vstack([x0, x0 + rng.normal(0.0, 0.3, (15, 10)) * np.r_[0.5, 0.5, 0.5, np.ones(7)]])
-        torso = [rig.skel.index(rig.role_map[r][0]) for r in ant.TORSO_ROLES if r in rig.role_map]
-        fast = RuleRig(rig, setup, ant.com_weights(rig, model), lambda r, rig=rig: ant._present(rig, r),
-                       torso, mpu)
-        got = fast.evaluate(xs)
-        ref, active = ant.rules_pose(rig, model, setup, xs)
+        rig, torso, fast, xs, got, ref, active = _both(model, w, threat, rng, 15)
         label = f"{region} az {az:+.0f} el {el:+.0f} size {size}"
         if got.active != active:
             problems.append(f"{label}: blocking arms {got.active}, rules_pose {active}")
@@ -131,16 +137,7 @@ def test_rigid_group_model_gives_the_rules_pose_on_other_role_maps(variant):
         threat = th.Threat(collision_point=head + frm * 0.25 / model.metres_per_unit, direction=-frm,
                            speed=26.0, radius=th.radius_from_size(size), mass=th.mass_from_size(size),
                            size=size, metres_per_unit=model.metres_per_unit)
-        rig = ant.point_rig(model, w)
-        setup = ant.threat_setup(threat, model, rig)
-        c0 = rules.initial_controls(setup.speed, setup.size, from_behind=setup.from_behind)
-        x0 = np.concatenate([np.zeros(3), c0.as_array()])
-        xs = np.vstack([x0, x0 + rng.normal(0.0, 0.3, (7, 10)) * np.r_[0.5, 0.5, 0.5, np.ones(7)]])
-        torso = [rig.skel.index(rig.role_map[r][0]) for r in ant.TORSO_ROLES if r in rig.role_map]
-        fast = RuleRig(rig, setup, ant.com_weights(rig, model), lambda r, rig=rig: ant._present(rig, r),
-                       torso, model.metres_per_unit)
-        got = fast.evaluate(xs)
-        ref, active = ant.rules_pose(rig, model, setup, xs)
+        rig, _torso, fast, xs, got, ref, active = _both(model, w, threat, rng, 7)
         state = fast.state(xs)
         d_pts = np.abs(state.points - ref.points).max() * model.metres_per_unit
         d_rot = np.abs(state.deltas - ref.deltas).max()
