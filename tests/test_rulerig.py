@@ -84,11 +84,15 @@ def test_rigid_group_model_gives_the_rules_pose(name, frame):
             diffs[f"foot {s}"] = np.abs(moved - got.feet[:, j, None]).max() * mpu
         state = fast.state(xs)
         diffs["every point"] = np.abs(state.points - ref.points).max() * mpu
+        # the first candidate's state again, from what the evaluation kept (the search's answer)
+        kept = fast.state(xs[:1])
+        diffs["kept state"] = np.abs(kept.points[0] - ref.points[0]).max() * mpu
         for what, d in diffs.items():
             if not d <= POS_TOL_M:
                 problems.append(f"{label}: {what} differs by {d:.2e} m")
         rot = {"torso": np.abs(got.torso - ref.deltas[:, [rig.slot[b] for b in torso]]).max(),
-               "every bone": np.abs(state.deltas - ref.deltas).max()}
+               "every bone": np.abs(state.deltas - ref.deltas).max(),
+               "kept state's bones": np.abs(kept.deltas[0] - ref.deltas[0]).max()}
         for what, d in rot.items():
             if not d <= ROT_TOL:
                 problems.append(f"{label}: {what} rotation differs by {d:.2e}")

@@ -116,6 +116,7 @@ class RuleRig:
         self.setup = setup
         self.mpu = float(metres_per_unit)
         self.active: dict[str, bool] | None = None
+        self._rows: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self.feet_weight = (np.sqrt(self.foot_count) * self.mpu)[None, :, None]
         self._for_threat(setup)
 
@@ -280,7 +281,9 @@ class RuleRig:
         The same state as :meth:`.pose.PointRig.evaluate` gives for the rules (to rounding), for
         :meth:`.pose.PointRig.to_channels` and :meth:`.pose.PointRig.points_dict`.
         """
-        _, (o, mats) = self.evaluate(x, groups=True)
+        x = np.atleast_2d(np.asarray(x, float))
+        hit = self._rows.get(x[0].tobytes()) if len(x) == 1 else None
+        o, mats = hit if hit is not None else self.evaluate(x, groups=True)[1]
         pg = self.point_group
         points = o[:, pg] + np.einsum("knij,nj->kni", mats[:, pg], self.local)
         return PoseState(points=points, deltas=mats[:, self.bone_group], reached={})
@@ -395,6 +398,12 @@ class RuleRig:
             dq[:, up] = (a1 @ dq[:, up].reshape(rows, 3, 1))[..., 0].reshape(k, nc, 3)
             dq[:, lo] = lower.reshape(k, nc, 3)
             com = self.mass @ o + dq.sum(axis=1) + self.wq[g:].sum(axis=0)
+            # Keep the first candidate's group transforms: the search's answer is one of the centres
+            # it evaluated, and :meth:`state` then needs no evaluation of its own.
+            m0 = self._group_rotations(d[:1], a1[:nc], a2[:nc], 1, nc, up, lo)
+            self._rows[x[0].tobytes()] = (o[:1].copy(), m0)
+            while len(self._rows) > 16:
+                self._rows.pop(next(iter(self._rows)))
         out = RulePose(com=com, wrists={s: end3[:, j] for j, s in enumerate(arms)},
                        torso=d[:, self.torso_groups], pelvis_z=p["pelvis"][:, 2],
                        feet=end3[:, na:] - self.ankles0[None], feet_count=self.foot_count,
