@@ -48,6 +48,7 @@ def rotvec_matrices(rv: np.ndarray) -> np.ndarray:
     return eye + s * km + (1.0 - c) * (km @ km)
 
 
+_EYE3 = np.eye(3)
 #: ``a @ CROSS_ROWS`` is the flattened cross-product matrix ``[a]x`` of each row ``a``.
 CROSS_ROWS = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
                        [0, -1, 0, 1, 0, 0, 0, 0, 0]], float)
@@ -76,7 +77,7 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     v = ((a @ CROSS_ROWS).reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0]
     out = (v * (1.0 / np.where(opposite, 1.0, 1.0 + c))[:, None])[:, :, None] * v[:, None, :]
     out += (v @ CROSS_ROWS).reshape(-1, 3, 3)
-    out += c[:, None, None] * np.eye(3)
+    out += c[:, None, None] * _EYE3
     if opposite.any():
         alt = cross3(a[opposite], [0.0, 0.0, 1.0])
         bad = np.linalg.norm(alt, axis=1) < 1e-6

@@ -42,6 +42,10 @@ from .rules import Controls
 SPINE: tuple[str, ...] = ("pelvis", "waist", "back", "neck")
 
 
+#: Rotations about Z: ``[z]x`` and the Rodrigues basis ``I, [z]x, [z]x^2``.
+_EYE = np.eye(3)
+_KZ = (np.array([0.0, 0.0, 1.0]) @ CROSS_ROWS).reshape(3, 3)
+_ZS = np.stack([np.eye(3), _KZ, _KZ @ _KZ])
 #: ``a @ _POLE_CROSS.T`` is ``DEFAULT_POLE x a``.
 _POLE_CROSS = (DEFAULT_POLE @ CROSS_ROWS).reshape(3, 3)
 def _two_bone(root: np.ndarray, l1: np.ndarray, l2: np.ndarray, target: np.ndarray, pole: np.ndarray,
@@ -195,6 +199,9 @@ class RuleRig:
             for b, frac in rig.joints[r]:
                 sub = [g for g in range(1, g_tree) if above(b, g)]
                 self.recoil_steps.append((r, frac, min(sub), max(sub) + 1))
+        self.recoil_max = float(rules.recoil_angles(1.0)["clavicle_l"][0])
+        self.recoil_sign = np.array([1.0 if r.endswith("_l") else -1.0 for r, _, _, _ in self.recoil_steps])
+        self.recoil_frac = np.array([frac for _, frac, _, _ in self.recoil_steps])
         # Joint positions by rigid forward kinematics: p = offset + sum_a D_a V[a] over the groups a on
         # the path from the root to the point's group (offsets between consecutive group roots, then
         # the point's offset from its own group's root).
@@ -235,7 +242,7 @@ class RuleRig:
         """What depends on the threat: the lean axis, the turn needed, the approach line."""
         self.lean_axis = rules.lean_axis(setup.travel)
         self.kl = (self.lean_axis @ CROSS_ROWS).reshape(3, 3)
-        self.kz = (np.array([0.0, 0.0, 1.0]) @ CROSS_ROWS).reshape(3, 3)
+        self.kz = _KZ
         self.phi = rules.turn_angle_needed(setup.facing, setup.travel, setup.left)
         # Lean and turn angles are linear in their (clipped) control terms within 0..1 (Table I's limits
         # are the full-control values), so each group's angle sums are a fixed vector times the control.
@@ -248,15 +255,19 @@ class RuleRig:
         spine3 = ("pelvis", "waist", "back")
         self.torso_lean = sum(float(lean1[j][0]) for j in spine3)
         self.torso_turn = sum(float(turn1[j][0]) for j in spine3)
-        self.recoil_max = float(rules.recoil_angles(1.0)["clavicle_l"][0])
-        self.recoil_sign = np.array([1.0 if r.endswith("_l") else -1.0 for r, _, _, _ in self.recoil_steps])
-        self.recoil_frac = np.array([frac for _, frac, _, _ in self.recoil_steps])
         self.line = rules.block_line(setup.collision, setup.travel, setup.radius, setup.left, self.mpu)
         # Rz(t) R_lean(l) = sum_ij [1, sin t, 1 - cos t]_i [1, sin l, 1 - cos l]_j Z_i L_j (Rodrigues twice).
-        zs = (np.eye(3), self.kz, self.kz @ self.kz)
-        ls = (np.eye(3), self.kl, self.kl @ self.kl)
-        self.basis = np.array([(zi @ lj).ravel() for zi in zs for lj in ls])          # (9, 9)
+        ls = np.stack([np.eye(3), self.kl, self.kl @ self.kl])
+        self.basis = np.einsum("aij,bjk->abik", _ZS, ls).reshape(9, 9)                  # (9, 9)
         self.facing_basis = self.basis.reshape(9, 3, 3) @ np.asarray(setup.facing, float)   # (9, 3)
+
+    @staticmethod
+    def _tiled(ch: dict, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The chains' bone lengths repeated for ``k`` candidates (k-major rows), cached per ``k``."""
+        hit = ch.get(("tiled", k))
+        if hit is None:
+            hit = ch[("tiled", k)] = (np.tile(ch["l1"], k), np.tile(ch["l2"], k))
+        return hit
 
     def _chains(self, arms: tuple[str, ...]) -> dict[str, np.ndarray]:
         """Columns and groups of the chains solved (the blocking arms, then both legs), cached."""
@@ -321,10 +332,10 @@ class RuleRig:
             else:
                 f = self._spin(tt, lt, self.facing_basis)                                 # (K, 3)
             fx = (f @ CROSS_ROWS).reshape(k, 3, 3)
-            fx2 = f[:, :, None] * f[:, None, :] - np.eye(3)
+            fx2 = f[:, :, None] * f[:, None, :] - _EYE
             a = (np.minimum(np.maximum(x[:, 5], 0.0), 1.0) * self.recoil_max)[None] \
                 * (self.recoil_sign * self.recoil_frac)[:, None]                              # (S, K)
-            mats = np.eye(3) + np.sin(a)[..., None, None] * fx + (1.0 - np.cos(a))[..., None, None] * fx2
+            mats = _EYE + np.sin(a)[..., None, None] * fx + (1.0 - np.cos(a))[..., None, None] * fx2
             for (_, _, lo, hi), m in zip(self.recoil_steps, mats, strict=True):
                 d[:, lo:hi] = m[:, None] @ d[:, lo:hi]
         # ---- Joint positions (rigid FK over the groups) and the pelvis offset.
@@ -374,7 +385,8 @@ class RuleRig:
         pole[:, na:] = off - np.einsum("kci,kci->kc", off, axis)[..., None] * axis
         rows = k * nc
         r = root.reshape(rows, 3)
-        mid, end = _two_bone(r, np.tile(ch["l1"], k), np.tile(ch["l2"], k), target.reshape(rows, 3),
+        l1, l2 = self._tiled(ch, k)
+        mid, end = _two_bone(r, l1, l2, target.reshape(rows, 3),
                              pole.reshape(rows, 3), swivel.reshape(rows))
         m_old = mid0.reshape(rows, 3) - r
         g = self.g_tree
@@ -427,7 +439,7 @@ class RuleRig:
         g = self.g_tree
         mats = np.empty((k, self.n_groups, 3, 3))
         mats[:, :g] = d
-        mats[:, g:] = np.eye(3)
+        mats[:, g:] = _EYE
         mats[:, up] = a1 @ d[:, up]
         mats[:, lo] = a2 @ a1 @ d[:, lo]
         return mats
