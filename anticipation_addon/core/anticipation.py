@@ -467,8 +467,13 @@ def balance_problem(model: RigModel, world: np.ndarray, threat: Threat, com_look
     fast = RuleRig(rig, setup, rig_com_weights(rig, model), lambda role: _present(rig, role), torso_bones,
                    mpu)
     max_h = CONTACT_HEIGHT_M / mpu
-    base_state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
-    poly = polygon_of(rig, base_state, 0, ground, max_h)   # the feet stay where they are
+    # The feet stay where they are: the origination pose's support polygon (kept on the rig).
+    cached = rig.__dict__.setdefault("_polygons", {})
+    poly = cached.get((ground, max_h))
+    if poly is None:
+        base_state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
+        poly = cached[(ground, max_h)] = polygon_of(rig, base_state, 0, ground, max_h)
+        poly.flags.writeable = False
     # COM_des: the look-ahead COM braced toward the threat, kept inside the support polygon.
     toward = unit(horizontal(-setup.travel))
     des = np.asarray(com_lookahead, float) + setup.brace * toward
