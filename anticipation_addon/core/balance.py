@@ -109,14 +109,16 @@ def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, 
 
 
 _SQRT_WEIGHTS = {key: float(np.sqrt(w)) for key, w in WEIGHTS.items()}
+_SQRT_BOUND = float(np.sqrt(BOUND_WEIGHT))
+_SQRT_CONTROL = float(np.sqrt(CONTROL_WEIGHT))
 
 
 def _stack(res: dict[str, np.ndarray], controls: np.ndarray, controls0: np.ndarray) -> np.ndarray:
     """All weighted residuals (K, R): Eq. (1)'s terms, the bound penalty and the pull to the rules."""
     parts = [_SQRT_WEIGHTS[key] * r for key, r in res.items()]
     over = np.maximum(controls - 1.0, 0.0) + np.maximum(-controls, 0.0)
-    parts.append(np.sqrt(BOUND_WEIGHT) * over)
-    parts.append(np.sqrt(CONTROL_WEIGHT) * (controls - controls0[None]))
+    parts.append(_SQRT_BOUND * over)
+    parts.append(_SQRT_CONTROL * (controls - controls0[None]))
     return np.concatenate(parts, axis=1)
 
 
