@@ -350,7 +350,7 @@ class PointRig:
         """Turn what bone ``bone`` carries by ``rot`` about ``centre_old``, then move it to ``centre_new``."""
         m = self.moved[bone]
         local = pts[:, m] - centre_old[:, None, :]
-        pts[:, m] = local @ rot.transpose(0, 2, 1) + centre_new[:, None, :]
+        pts[:, m] = local @ np.ascontiguousarray(rot.transpose(0, 2, 1)) + centre_new[:, None, :]
         sub = (self.sub if subs is None else subs)[bone]
         if not isinstance(sub, slice) and len(sub) == 0:
             return
