@@ -56,24 +56,31 @@ def open_blend(path: str) -> None:
         raise CliError(f"cannot open {path}: {str(exc).strip().splitlines()[-1]}") from None
 
 
-def find_armature(name: str | None):
-    """The armature named ``name``, or the only armature in the file; CliError otherwise."""
+def _find_one(name: str | None, accept, what: str, not_it, none_hint: str, flag: str):
+    """The object named ``name`` (``accept`` must take it, else ``not_it(obj)`` is the error), or the only
+    object in the file that ``accept`` takes; CliError otherwise."""
     import bpy
 
     if name:
         obj = bpy.data.objects.get(name)
         if obj is None:
             raise CliError(f"no object named {name!r} in the file")
-        if obj.type != "ARMATURE":
-            raise CliError(f"{name!r} is a {obj.type.lower()} object, not an armature")
+        if not accept(obj):
+            raise CliError(not_it(obj))
         return obj
-    arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
-    if not arms:
-        raise CliError("the file has no armature")
-    if len(arms) > 1:
-        names = ", ".join(sorted(o.name for o in arms))
-        raise CliError(f"the file has {len(arms)} armatures ({names}): choose one with --armature NAME")
-    return arms[0]
+    found = [o for o in bpy.data.objects if accept(o)]
+    if not found:
+        raise CliError(f"the file has no {what}{none_hint}")
+    if len(found) > 1:
+        names = ", ".join(sorted(o.name for o in found))
+        raise CliError(f"the file has {len(found)} {what}s ({names}): choose one with {flag} NAME")
+    return found[0]
+
+
+def find_armature(name: str | None):
+    """The armature named ``name``, or the only armature in the file; CliError otherwise."""
+    return _find_one(name, lambda o: o.type == "ARMATURE", "armature",
+                     lambda o: f"{o.name!r} is a {o.type.lower()} object, not an armature", "", "--armature")
 
 
 def cmd_rig(args: argparse.Namespace) -> int:
@@ -100,24 +107,11 @@ def cmd_rig(args: argparse.Namespace) -> int:
 
 def find_threat(name: str | None):
     """The threat Empty named ``name``, or the only threat in the file; CliError otherwise."""
-    import bpy
-
     from .adapters.threat import is_threat
 
-    if name:
-        obj = bpy.data.objects.get(name)
-        if obj is None:
-            raise CliError(f"no object named {name!r} in the file")
-        if not is_threat(obj):
-            raise CliError(f"{name!r} is not a threat (an Empty made by Add Threat)")
-        return obj
-    threats = [o for o in bpy.data.objects if is_threat(o)]
-    if not threats:
-        raise CliError("the file has no threat: add one with Add Threat")
-    if len(threats) > 1:
-        names = ", ".join(sorted(o.name for o in threats))
-        raise CliError(f"the file has {len(threats)} threats ({names}): choose one with --threat NAME")
-    return threats[0]
+    return _find_one(name, is_threat, "threat",
+                     lambda o: f"{o.name!r} is not a threat (an Empty made by Add Threat)",
+                     ": add one with Add Threat", "--threat")
 
 
 def _plain(value):

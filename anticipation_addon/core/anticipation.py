@@ -19,7 +19,8 @@ quantities (threat radius, brace offset, clearances).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -363,7 +364,11 @@ def block_fn(rig: PointRig, model: RigModel, setup: ThreatSetup, c: Controls, k:
 def rules_pose(rig: PointRig, model: RigModel, setup: ThreatSetup, x: np.ndarray,
                active: dict[str, bool] | None = None,
                track: np.ndarray | None = None) -> tuple[PoseState, dict[str, bool]]:
-    """The rule pose of ``K`` candidates ``x`` (K, 10): pelvis offset (in 0.1 m) then the control terms."""
+    """The rule pose of ``K`` candidates ``x`` (K, 10): pelvis offset (in 0.1 m) then the control terms.
+
+    The point model's pose, every point moved through every rule in turn: the straightforward form that
+    :class:`.rulerig.RuleRig` (what the search uses) is checked against.
+    """
     x = np.atleast_2d(x)
     k = len(x)
     c = Controls.from_array(x[:, 3:])
@@ -382,7 +387,6 @@ def rules_pose(rig: PointRig, model: RigModel, setup: ThreatSetup, x: np.ndarray
 class SustainedResult:
     """The sustained pose (Sections III-C and IV) and how the balance search got there."""
 
-    rules_state: _RulePose              # the rules' pose before balance, evaluated when asked for
     pose: PoseChannels                  # the balanced sustained pose (Fig. 2, orange)
     controls_before: dict[str, float]
     controls_after: dict[str, float]
@@ -397,26 +401,26 @@ class SustainedResult:
     blocking: dict[str, bool]
     region: str
     from_behind: bool
-    points_state: tuple | None = None   # (rig, state) of the balanced pose, for :attr:`points`
+    #: (rig, origination channels, rule-pose state, balanced state): what the properties below need.
+    states: tuple = field(default=(), repr=False)
 
-    @property
+    @cached_property
     def points(self) -> dict[str, np.ndarray]:
         """The balanced pose's named points (3,), world units (computed when first read)."""
-        cached = self.__dict__.get("_points")
-        if cached is None:
-            rig, state = self.points_state
-            cached = self.__dict__["_points"] = rig.points_dict(state, 0)
-        return cached
+        rig, _, _, balanced = self.states
+        return rig.points_dict(balanced, 0)
 
-    @property
+    @cached_property
     def rules_pose(self) -> PoseChannels:
-        """The rules' pose before balance (Fig. 2, yellow)."""
-        return self.rules_state.get()[0]
+        """The rules' pose before balance (Fig. 2, yellow), computed when first read."""
+        rig, channels, rules_state, _ = self.states
+        return _channels(rig, rules_state, channels)
 
-    @property
+    @cached_property
     def rule_points(self) -> dict[str, np.ndarray]:
         """The rules' pose's named points (3,)."""
-        return self.rules_state.get()[1]
+        rig, _, rules_state, _ = self.states
+        return rig.points_dict(rules_state, 0)
 
     def report(self, metres_per_unit: float) -> dict:
         """A JSON-ready summary (metres, degrees-free control terms, iterations, errors)."""
@@ -516,34 +520,21 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
     state1 = fast.state(result.x[None])
     com1 = com_of(rig, model, state1)[0]
     c1 = Controls.from_array(result.x[3:]).clipped()
-    lazy = _RulePose(rig, model, setup, x0, active, channels)
     return SustainedResult(
-        rules_state=lazy, pose=rig.to_channels(state1, channels),
+        pose=rig.to_channels(state1, channels),
         controls_before=c0.as_dict(), controls_after=c1.as_dict(),
         pelvis_offset_m=result.x[:3] * PELVIS_SCALE_M,
         com_before=com0, com_after=com1, com_des=des,
         margin_before_m=support_margin(com0[:2], poly) * mpu,
         margin_after_m=support_margin(com1[:2], poly) * mpu,   # the feet have not moved (to 1e-12)
         polygon=poly, balance=result, blocking=active, region=setup.region, from_behind=setup.from_behind,
-        points_state=(rig, state1),
+        states=(rig, channels, fast.state(x0[None]), state1),
     )
 
 
-class _RulePose:
-    """The rules' pose before balance, evaluated on the point rig when first asked for (figures, reports)."""
-
-    def __init__(self, rig: PointRig, model: RigModel, setup: ThreatSetup, x0: np.ndarray,
-                 active: dict[str, bool], channels: PoseChannels) -> None:
-        self.args = (rig, model, setup, x0, active, channels)
-        self.value: tuple[PoseChannels, dict[str, np.ndarray]] | None = None
-
-    @single_blas_thread
-    def get(self) -> tuple[PoseChannels, dict[str, np.ndarray]]:
-        if self.value is None:
-            rig, model, setup, x0, active, channels = self.args
-            state0, _ = rules_pose(rig, model, setup, x0, active)
-            self.value = rig.to_channels(state0, channels), rig.points_dict(state0, 0)
-        return self.value
+@single_blas_thread
+def _channels(rig: PointRig, state: PoseState, channels: PoseChannels) -> PoseChannels:
+    return rig.to_channels(state, channels)
 
 
 @single_blas_thread

@@ -33,12 +33,14 @@ DEFAULT_POLE = np.array([0.0, 0.0, -1.0])
 _FALLBACKS = (np.array([0.0, 0.0, -1.0]), np.array([0.0, -1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
 
 
-def _as_frames(a: np.ndarray | float, n: int, width: int | None = 3) -> np.ndarray:
+def _as_frames(a: np.ndarray | float, n: int, width: int | None = 3, copy: bool = True) -> np.ndarray:
+    """``a`` as (n,) or (n, width) floats: a copy, or with ``copy=False`` possibly a read-only view."""
     arr = np.asarray(a, dtype=float)
     shape = (n,) if width is None else (n, width)
     if arr.shape == shape:
-        return arr.copy()
-    return np.broadcast_to(arr, shape).astype(float)
+        return arr.copy() if copy else arr
+    out = np.broadcast_to(arr, shape)
+    return out.astype(float) if copy else out
 
 
 def _norm(v: np.ndarray) -> np.ndarray:
@@ -58,6 +60,10 @@ def _unit(v: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
 
 def _perpendicular(axis: np.ndarray, pole: np.ndarray) -> np.ndarray:
     """Unit component of ``pole`` perpendicular to the unit ``axis`` rows, with deterministic fallbacks."""
+    perp = pole - np.einsum("fi,fi->f", pole, axis)[:, None] * axis
+    n = np.sqrt(np.einsum("fi,fi->f", perp, perp))
+    if np.all((n > 1e-6 * np.maximum(np.sqrt(np.einsum("fi,fi->f", pole, pole)), _EPS)) & (n > 1e-12)):
+        return perp / n[:, None]       # the usual case: the pole is clear of every axis
     out = np.zeros_like(axis)
     done = np.zeros(len(axis), dtype=bool)
     for cand in (pole,) + tuple(np.broadcast_to(f, axis.shape) for f in _FALLBACKS):
@@ -102,26 +108,29 @@ def two_bone_ik(
     n = max(root.reshape(-1, 3).shape[0], target.reshape(-1, 3).shape[0],
             np.asarray(l1).size, np.asarray(l2).size, np.asarray(swivel).size,
             1 if pole is None else np.asarray(pole).reshape(-1, 3).shape[0])
-    root = _as_frames(root, n)
+    root = _as_frames(root, n, copy=False)       # read only; ``target`` is copied: it may be ``end``
     target = _as_frames(target, n)
-    l1 = np.abs(_as_frames(l1, n, None))
-    l2 = np.abs(_as_frames(l2, n, None))
-    swivel = _as_frames(swivel, n, None)
-    pole = _as_frames(DEFAULT_POLE if pole is None else pole, n)
+    l1 = np.abs(_as_frames(l1, n, None, copy=False))
+    l2 = np.abs(_as_frames(l2, n, None, copy=False))
+    swivel = _as_frames(swivel, n, None, copy=False)
+    pole = _as_frames(DEFAULT_POLE if pole is None else pole, n, copy=False)
 
     offset = target - root
-    dist = _norm(offset)
+    dist = np.sqrt(np.einsum("fi,fi->f", offset, offset))
     # Direction root -> target; a target on the root has no direction: point along the pole instead.
-    axis = _unit(offset, fallback=None)
-    on_root = dist <= 1e-12
-    if on_root.any():
-        axis[on_root] = _unit(pole[on_root], fallback=np.array([0.0, 0.0, -1.0]))
+    if dist.min() > 1e-9:
+        axis = offset / dist[:, None]
+    else:
+        axis = _unit(offset, fallback=None)
+        on_root = dist <= 1e-12
+        if on_root.any():
+            axis[on_root] = _unit(pole[on_root], fallback=np.array([0.0, 0.0, -1.0]))
 
     reach_max = l1 + l2
     reach_min = np.abs(l1 - l2)
     tol = 1e-12 * np.maximum(reach_max, 1e-12)  # round-off only: a met target is met to ~1e-12
     reached = (dist <= reach_max + tol) & (dist >= reach_min - tol)
-    d = np.clip(dist, reach_min, reach_max)
+    d = np.minimum(np.maximum(dist, reach_min), reach_max)
     safe_d = np.maximum(d, 1e-12)
 
     # Distance along the axis from root to the circle's centre, and the circle's radius.  The radius is
@@ -132,19 +141,23 @@ def two_bone_ik(
     heron = (np.maximum(reach_max + d, 0.0) * np.maximum(reach_max - d, 0.0)
              * np.maximum(d + diff, 0.0) * np.maximum(d - diff, 0.0))
     radius = np.sqrt(heron) / (2.0 * safe_d)
+    along = np.minimum(np.maximum(along, -l1), l1)
+    radius = np.minimum(radius, l1)
     on_axis = d <= 1e-12  # l1 == l2 folded onto the root: the mid joint is anywhere on a sphere
-    along = np.where(on_axis, 0.0, np.clip(along, -l1, l1))
-    radius = np.where(on_axis, l1, np.minimum(radius, l1))
+    if on_axis.any():
+        along = np.where(on_axis, 0.0, along)
+        radius = np.where(on_axis, l1, radius)
     straight = ~reached & ~on_axis
-    along = np.where(straight, np.where((dist > reach_max) | (l1 >= l2), l1, -l1), along)
-    radius = np.where(straight, 0.0, radius)
+    if straight.any():
+        along = np.where(straight, np.where((dist > reach_max) | (l1 >= l2), l1, -l1), along)
+        radius = np.where(straight, 0.0, radius)
 
     u = _perpendicular(axis, pole)
     v = cross3(axis, u)
-    c, s = np.cos(swivel)[:, None], np.sin(swivel)[:, None]
-    mid = root + along[:, None] * axis + radius[:, None] * (c * u + s * v)
+    mid = root + along[:, None] * axis + (radius * np.cos(swivel))[:, None] * u \
+        + (radius * np.sin(swivel))[:, None] * v
     # A reachable target is met exactly; an unreachable one is clamped along the root->target direction.
-    end = np.where(reached[:, None], target, root + d[:, None] * axis)
+    end = target if reached.all() else np.where(reached[:, None], target, root + d[:, None] * axis)
     return mid, end, reached
 
 

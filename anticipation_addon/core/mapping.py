@@ -498,18 +498,14 @@ def auto_map(skel: Skeleton) -> RoleMap:
     left_dir = _facing_left(t, up, legs)
     hips = t.lca(leg_a, leg_b)  # the pelvis, or an offset bone below it shared by both legs (CC_Base)
     leg_len = t.geodesic(pelvis, leg_a)
-    a_left = _limb_side(t, t.path(hips, leg_a), t.path(hips, leg_b), left_dir, leg_len)
-    for leg, is_left in ((legs[0], a_left), (legs[1], not a_left)):
-        suffix = "_l" if is_left else "_r"
-        for part, bones in leg.items():
-            out[part + suffix] = bones
     arms = [_arm_chain(t, chest, arm_a), _arm_chain(t, chest, arm_b)]
     arm_len = t.geodesic(chest, arm_a)
-    a_left = _limb_side(t, t.path(chest, arm_a), t.path(chest, arm_b), left_dir, arm_len)
-    for arm, is_left in ((arms[0], a_left), (arms[1], not a_left)):
-        suffix = "_l" if is_left else "_r"
-        for part, bones in arm.items():
-            out[part + suffix] = bones
+    limbs = ((legs, hips, leg_a, leg_b, leg_len), (arms, chest, arm_a, arm_b, arm_len))
+    for pair, base, a, b, length in limbs:
+        a_left = _limb_side(t, t.path(base, a), t.path(base, b), left_dir, length)
+        for limb, is_left in ((pair[0], a_left), (pair[1], not a_left)):
+            for part, bones in limb.items():
+                out[part + ("_l" if is_left else "_r")] = bones
 
     role_map: RoleMap = {r: [skel.names[b] for b in out[r]] for r in ROLES if out.get(r)}
     missing = missing_roles(skel, role_map)

@@ -48,36 +48,6 @@ _KZ = (np.array([0.0, 0.0, 1.0]) @ CROSS_ROWS).reshape(3, 3)
 _ZS = np.stack([np.eye(3), _KZ, _KZ @ _KZ])
 #: ``a @ _POLE_CROSS.T`` is ``DEFAULT_POLE x a``.
 _POLE_CROSS = (DEFAULT_POLE @ CROSS_ROWS).reshape(3, 3)
-def _two_bone(root: np.ndarray, l1: np.ndarray, l2: np.ndarray, target: np.ndarray, pole: np.ndarray,
-              swivel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`.ik.two_bone_ik` (mid, end) in fewer numpy calls; its general form on degenerate rows.
-
-    The mid joint's circle radius is ``sqrt(l1^2 - along^2)`` rather than Heron's formula: the chains
-    here are never straight (the legs are kept within 99.9% of their reach, a blocking arm's target
-    within 97%), where the two agree to rounding.
-    """
-    offset = target - root
-    dist = np.sqrt(np.einsum("ki,ki->k", offset, offset))
-    reach_max = l1 + l2
-    reach_min = np.abs(l1 - l2)
-    if dist.min() <= 1e-9 or np.any(dist >= reach_max) or np.any(dist <= reach_min):
-        mid, end, _ = two_bone_ik(root, l1, l2, target, pole=pole, swivel=swivel)
-        return mid, end
-    axis = offset / dist[:, None]
-    perp = pole - np.einsum("ki,ki->k", pole, axis)[:, None] * axis
-    n = np.sqrt(np.einsum("ki,ki->k", perp, perp))
-    if np.any(n <= 1e-6 * np.sqrt(np.einsum("ki,ki->k", pole, pole))) or n.min() <= 1e-12:
-        mid, end, _ = two_bone_ik(root, l1, l2, target, pole=pole, swivel=swivel)
-        return mid, end
-    u = perp / n[:, None]
-    along = np.minimum(np.maximum(((l1 - l2) * reach_max + dist * dist) / (2.0 * dist), -l1), l1)
-    radius = np.sqrt(np.maximum(l1 * l1 - along * along, 0.0))
-    v = ((axis @ CROSS_ROWS).reshape(-1, 3, 3) @ u[:, :, None])[:, :, 0]
-    mid = root + along[:, None] * axis + (radius * np.cos(swivel))[:, None] * u \
-        + (radius * np.sin(swivel))[:, None] * v
-    return mid, target
-
-
 @dataclass
 class RulePose:
     """What the balance search needs of a batch of ``K`` rule poses (world units)."""
@@ -386,8 +356,8 @@ class RuleRig:
         rows = k * nc
         r = root.reshape(rows, 3)
         l1, l2 = self._tiled(ch, k)
-        mid, end = _two_bone(r, l1, l2, target.reshape(rows, 3),
-                             pole.reshape(rows, 3), swivel.reshape(rows))
+        mid, end, _ = two_bone_ik(r, l1, l2, target.reshape(rows, 3), pole=pole.reshape(rows, 3),
+                                  swivel=swivel.reshape(rows))
         m_old = mid0.reshape(rows, 3) - r
         g = self.g_tree
         up, lo = ch["upper"], ch["lower"]
