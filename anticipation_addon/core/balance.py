@@ -1,4 +1,4 @@
-"""Balance of the sustained pose: a bound-constrained BFGS search over ten degrees of freedom (Section IV).
+"""Balance of the sustained pose: Gauss-Newton, then bound-constrained BFGS, over ten DOF (Section IV).
 
 The rules may leave the character out of balance.  The search moves the projected centre of mass
 ``COM_cur`` toward ``COM_des`` (a look-ahead mocap frame's COM shifted toward the threat to brace for
@@ -21,12 +21,13 @@ Choices the paper leaves open, stated here:
   displacement; the control terms stay within 0..1 (L-BFGS-B's bounds; a penalty beyond them is only a
   guard).
 * The gradient is a forward difference evaluated for all ten coordinates in one batch (the pose model
-  is vectorised, so 11 candidates cost about as much as one).  One Gauss-Newton step from the rule
-  pose comes first, then scipy's L-BFGS-B (BFGS with the control terms' 0..1 bounds) on coordinates
-  scaled by the Gauss-Newton Hessian's diagonal, stopped when an iteration gains less than
-  :data:`FTOL` of the objective (besides its own gradient tolerance).  The bounds replace a penalty
-  whose kink made plain BFGS crawl along a bound for 15-35 evaluations on large threats; the median
-  is now 6 evaluations of the pose model.
+  is vectorised, so 11 candidates cost about as much as one); the batch also gives the residuals'
+  Jacobian.  **Our choice:** since Eq. (1) is a sum of squares, projected Gauss-Newton steps come first
+  (2-3 evaluations for a typical threat), then scipy's L-BFGS-B (BFGS with the control terms' 0..1
+  bounds) on coordinates scaled by the Gauss-Newton Hessian's diagonal: it confirms at once where
+  Gauss-Newton has converged, and otherwise goes on until an iteration gains less than :data:`FTOL` of
+  the objective.  The bounds replace a penalty whose kink made plain BFGS crawl along a bound for 15-35
+  evaluations on large threats; the median is now 3 evaluations of the pose model (see :func:`balance`).
 * The legs are kept in reach (the body is lowered where a leg could not reach its fixed ankle), so
   the feet do not move at all; ``err_footPos`` stays as a guard.
 """
@@ -50,6 +51,10 @@ BOUND_WEIGHT: float = 100.0
 #: move the wrists or the torso, so without it they would be free directions of Eq. (1) and BFGS would
 #: wander along them; with it the search is well posed and converges in a few iterations.
 CONTROL_WEIGHT: float = 0.05
+#: The pull on recoil is stronger: raising the clavicles barely moves the wrists or the torso but does
+#: move the COM a little, so with the common weight the search would drop the rules' protective shrug
+#: for a sliver of balance (a medicine ball then ended with less clavicle elevation than a beach ball).
+RECOIL_WEIGHT: float = 0.2
 #: The search stops when one BFGS iteration lowers Eq. (1) by less than this fraction of its value.
 FTOL: float = 1e-2
 
@@ -110,7 +115,7 @@ def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, 
 
 _SQRT_WEIGHTS = {key: float(np.sqrt(w)) for key, w in WEIGHTS.items()}
 _SQRT_BOUND = float(np.sqrt(BOUND_WEIGHT))
-_SQRT_CONTROL = float(np.sqrt(CONTROL_WEIGHT))
+_SQRT_CONTROL = np.sqrt(np.array([CONTROL_WEIGHT, CONTROL_WEIGHT, RECOIL_WEIGHT] + [CONTROL_WEIGHT] * 4))
 
 
 def _stack(res: dict[str, np.ndarray], controls: np.ndarray, controls0: np.ndarray) -> np.ndarray:
@@ -126,25 +131,66 @@ def _terms(res: dict[str, np.ndarray]) -> dict[str, float]:
     return {key: float(np.sum(r[0] ** 2)) for key, r in res.items()}
 
 
+def _gauss_newton_step(x: np.ndarray, r: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """One projected Gauss-Newton step from ``x`` given the weighted residuals ``r`` (1 + n, R) at ``x``
+    and at its forward steps ``h`` (n,): the new point (control terms in 0..1), the sum of squares the
+    linear model predicts there, and the Gauss-Newton Hessian ``J^T J`` (n, n).
+
+    A control term the step pushes past a bound is held on it and the others are solved again with it
+    held (one active-set pass), so a term at the end of its range does not drag the rest off course.
+    """
+    n = len(x)
+    jac = ((r[1:n + 1] - r[:1]) / h[:, None]).T       # (R, n)
+    hess = jac.T @ jac
+    grad = jac.T @ r[0]
+
+    def solve(hm: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        w, v = np.linalg.eigh(hm)
+        w = np.maximum(w, 1e-6 * max(float(w.max()), 1e-12))
+        return -(v / w) @ (v.T @ rhs)
+
+    new = x + solve(hess, grad)
+    new[3:] = np.clip(new[3:], 0.0, 1.0)
+    held = np.zeros(n, bool)
+    held[3:] = ((new[3:] <= 0.0) & (grad[3:] > 0.0)) | ((new[3:] >= 1.0) & (grad[3:] < 0.0))
+    if held.any() and not held.all():
+        free = ~held
+        step = np.zeros(n)
+        step[held] = new[held] - x[held]
+        step[free] = solve(hess[np.ix_(free, free)], grad[free] + hess[np.ix_(free, held)] @ step[held])
+        new = x + step
+        new[3:] = np.clip(new[3:], 0.0, 1.0)
+    model = r[0] + jac @ (new - x)
+    return new, float(model @ model), hess
+
+
 def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndarray,
-            max_iter: int = 40, gtol: float = 1e-5, eps: float = 1e-5) -> BalanceResult:
-    """Minimise Eq. (1) with scipy's bound-constrained BFGS (L-BFGS-B) from the rule pose ``x0`` (Section IV).
+            max_iter: int = 40, max_gauss_newton: int = 8, eps: float = 1e-5) -> BalanceResult:
+    """Minimise Eq. (1) from the rule pose ``x0``: Gauss-Newton steps, then scipy's L-BFGS-B (Section IV).
 
     ``evaluate(X)`` takes (K, 10) candidates (pelvis offset in units of :data:`PELVIS_SCALE_M`
-    metres, then the seven control terms) and returns the residuals of each term (:func:`residuals`).
-    The gradient is a forward difference of all ten coordinates in one batch (step ``eps``), which also
-    gives the Jacobian ``J`` of the residuals at the rule pose.  From it:
+    metres, then the seven control terms) and returns the residuals of each term
+    (:func:`rule_residuals`).  Every evaluation is one batch: the centre and its forward steps in all
+    ten coordinates (step ``eps``), which gives Eq. (1), its gradient and the Jacobian ``J`` of the
+    residuals at once.
 
-    * one Gauss-Newton step (``-(J^T J)^-1 J^T r``, the control terms clipped to 0..1) is tried first
-      and kept when it lowers Eq. (1) (the objective is a sum of squares, so this is most of the way
-      for the small corrections a rule pose usually needs);
-    * the coordinates are scaled by the square roots of the Gauss-Newton Hessian's diagonal, so that
-      BFGS's first steps are of the right size in every direction;
-    * the control terms are kept in 0..1 by L-BFGS-B's bounds rather than by a penalty: the optimum
-      often sits on a bound (an arm at the end of its reach), where a penalty's kink would make BFGS
-      crawl along it.
+    **Our choice (the paper says BFGS):** Eq. (1) is a sum of squares, so the Jacobian that the gradient
+    costs anyway also gives Gauss-Newton's model of it.  The search therefore
 
-    The search stops when an iteration gains less than :data:`FTOL` of Eq. (1).
+    * takes projected Gauss-Newton steps (``-(J^T J)^-1 J^T r``, a control term pushed past 0..1 held on
+      its bound) while each lowers Eq. (1), until the model predicts, or a step gains, less than
+      :data:`FTOL` of its value (two or three evaluations for a typical threat);
+    * then hands the best point to scipy's L-BFGS-B (BFGS with the control terms' 0..1 bounds) on
+      coordinates scaled by the Gauss-Newton Hessian's diagonal.  Its projected-gradient tolerance is
+      the same criterion (a gradient this small predicts a gain below :data:`FTOL`), so where
+      Gauss-Newton has converged BFGS confirms it at once from the cached evaluation; where a kink
+      stopped Gauss-Newton (a leg at full stretch, an arm at the end of its reach), BFGS goes on and
+      stops when an iteration gains less than :data:`FTOL`.
+
+    Measured: on the bench's 30 threats on CMU 131, 3 evaluations of the pose model (median) instead of
+    the L-BFGS-B-only search's 5.  On 81 threats over 9 frames of 4 clips, Eq. (1) ends within 10% of a
+    careful search (central differences, tight tolerances, several starts) for 75 (L-BFGS-B alone: 65),
+    with a median of 5 evaluations (L-BFGS-B alone: 6).
     """
     x0 = np.asarray(x0, float)
     n = len(x0)
@@ -171,24 +217,34 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
         hit = seen.get(np.asarray(x, float).tobytes())
         return _terms(hit if hit is not None else evaluate(np.asarray(x, float)[None]))
 
-    r0, h0 = batch(x0)
-    f0 = float(np.sum(r0[0] ** 2))
-    jac = ((r0[1:n + 1] - r0[:1]) / h0[:, None]).T     # (R, n)
-    hess = jac.T @ jac
-    evals, evecs = np.linalg.eigh(hess)
-    evals = np.maximum(evals, 1e-6 * max(float(evals.max()), 1e-12))
+    # ---- Gauss-Newton from the rule pose.
+    r, h = batch(x0)
+    best = {"x": x0, "r": (r, h), "f": float(np.sum(r[0] ** 2))}
     before = terms_at(x0)
-    # Gauss-Newton's step from the rule pose.
-    start = x0 - (evecs / evals) @ evecs.T @ (jac.T @ r0[0])
-    start[3:] = np.clip(start[3:], 0.0, 1.0)
-    first = {"x": x0, "r": (r0, h0), "f": f0}
-    r_gn, h_gn = batch(start)
-    f_gn = float(np.sum(r_gn[0] ** 2))
-    if f_gn < f0:
-        first = {"x": start, "r": (r_gn, h_gn), "f": f_gn}
-    scale = np.sqrt(np.maximum(np.diag(hess), 1e-6 * max(float(np.diag(hess).max()), 1e-12)))
-    y_first = first["x"] * scale
-    cache = {y_first.tobytes(): first["r"]}        # keyed on the optimiser's own coordinates
+    steps = 0
+    hess = None
+    for _ in range(max_gauss_newton):
+        x_new, predicted, hess = _gauss_newton_step(best["x"], *best["r"])
+        if best["f"] - predicted <= FTOL * best["f"]:
+            break                                       # the model expects less than FTOL
+        r, h = batch(x_new)
+        f_new = float(np.sum(r[0] ** 2))
+        if f_new >= best["f"]:
+            break                                       # a kink: BFGS's line search takes over
+        gain = best["f"] - f_new
+        best = {"x": x_new, "r": (r, h), "f": f_new}
+        steps += 1
+        hess = None
+        if gain <= FTOL * f_new:
+            break
+    if hess is None:
+        hess = _gauss_newton_step(best["x"], *best["r"])[2]
+
+    # ---- L-BFGS-B from there, on coordinates scaled by the Hessian's diagonal.
+    diag = np.diag(hess)
+    scale = np.sqrt(np.maximum(diag, 1e-6 * max(float(diag.max()), 1e-12)))
+    y_first = best["x"] * scale
+    cache = {y_first.tobytes(): best["r"]}        # keyed on the optimiser's own coordinates
 
     def fun(y: np.ndarray) -> tuple[float, np.ndarray]:
         hit = cache.pop(np.asarray(y, float).tobytes(), None)
@@ -196,7 +252,7 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
         tot = np.sum(r * r, axis=1)
         return float(tot[0]), (tot[1:n + 1] - tot[0]) / h / scale
 
-    last = {"f": first["f"], "stalled": False}
+    last = {"f": best["f"], "stalled": False}
 
     def stop_when_flat(intermediate_result) -> None:
         # Stop once an iteration gains less than FTOL of Eq. (1) (a relative tolerance: L-BFGS-B's own
@@ -207,14 +263,19 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
             raise StopIteration
         last["f"] = f
 
+    # In the scaled coordinates the Hessian is about the identity, so a projected gradient g predicts a
+    # gain of about |g|^2 / 2 <= n max|g|^2 / 2: below FTOL of Eq. (1) when max|g| is below this.
+    gtol = float(np.sqrt(2.0 * FTOL * best["f"] / n))
     bounds = [(None, None)] * 3 + [(0.0, s) for s in scale[3:]]
-    x, nit = first["x"], 1
+    x, nit = best["x"], steps
     for _attempt in range(3):
-        res = minimize(fun, y_first if x is first["x"] else x * scale, jac=True, method="L-BFGS-B",
+        res = minimize(fun, y_first if x is best["x"] else x * scale, jac=True, method="L-BFGS-B",
                        bounds=bounds, callback=stop_when_flat,
                        options={"maxiter": max_iter, "gtol": gtol, "ftol": 1e-12})
         nit += int(res.nit)
-        if float(res.fun) <= first["f"]:   # never worse than where the search started
+        if np.array_equal(res.x, y_first):
+            x = best["x"]                 # (the very point evaluated, not its rounded round trip)
+        elif float(res.fun) <= best["f"]:   # never worse than where the search started
             x = res.x / scale
         # An abnormal end of the line search (status 2): no lower Eq. (1) along the search direction.
         # The objective has kinks (legs at full stretch, an arm at the end of its reach, a control term
@@ -233,6 +294,9 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
         message = f"converged: an iteration improved Eq. (1) by less than {FTOL:g} of its value"
     elif kink:
         message = "converged: the line search found no lower value (a kink of Eq. (1))"
+    elif int(res.nit) == 0 and res.success:
+        message = (f"converged: Gauss-Newton's next step would gain less than {FTOL:g} of Eq. (1), "
+                   "and BFGS's projected gradient agrees")
     else:
         message = str(res.message)
     return BalanceResult(x=x, iterations=nit, evaluations=count["evals"],

@@ -430,26 +430,34 @@ class PointRig:
         armature space and orthonormalised (the nearest rotation).
         """
         skel = self.skel
-        obj = skel.object_matrix
-        obj3 = obj[:3, :3]
-        obj_inv = affine_inverse(obj)
+        fixed = self.__dict__.get("_to_channels_fixed")
+        if fixed is None:
+            # What does not depend on the candidates, once per rig: the armature object's inverse, the
+            # moved bones' old orientations in armature space and their head points.
+            obj = skel.object_matrix
+            obj_inv = affine_inverse(obj)
+            gram = obj[:3, :3].T @ obj[:3, :3]
+            bones = np.array(self.bones, int)
+            fixed = self._to_channels_fixed = {
+                "obj3": obj[:3, :3], "obj_inv": obj_inv, "identity": bool(np.array_equal(obj, np.eye(4))),
+                "uniform": bool(np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12)),
+                "bones": bones, "old_arm": (obj_inv[:3, :3] @ self.worlds[:, bones][..., :3, :3]),
+                "heads": np.array([self.head_point(b) for b in self.bones], int)}
+        obj3, obj_inv, bones = fixed["obj3"], fixed["obj_inv"], fixed["bones"]
         rows = np.arange(len(state.points)) if i is None else np.array([i])
         f = len(rows)
-        worlds = self.worlds if len(self.worlds) == len(state.points) else self.worlds[[0]]
-        worlds = np.broadcast_to(worlds, (len(state.points),) + worlds.shape[1:])[rows]
-        if np.array_equal(obj, np.eye(4)):
+        old_rot = fixed["old_arm"] if len(self.worlds) == len(state.points) else fixed["old_arm"][[0]]
+        old_rot = np.broadcast_to(old_rot, (len(state.points),) + old_rot.shape[1:])[rows]
+        if fixed["identity"]:
             arm_deltas = state.deltas[rows]                 # the usual armature: world = armature space
         else:
             arm_deltas = inverse3(obj3) @ state.deltas[rows] @ obj3
-            gram = obj3.T @ obj3
-            if not np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12):
+            if not fixed["uniform"]:
                 arm_deltas = nearest_rotations(arm_deltas)  # a non-uniformly scaled object
         mats = np.broadcast_to(np.eye(4), (f, len(skel), 4, 4)).copy()
-        bones = np.array(self.bones, int)
-        old_arm = obj_inv @ worlds[:, bones]
-        moved = np.broadcast_to(np.eye(4), (f, len(bones), 4, 4)).copy()
-        moved[..., :3, :3] = arm_deltas @ old_arm[..., :3, :3]
-        heads = state.points[rows][:, [self.head_point(b) for b in self.bones]]
+        moved = mats[:, bones]
+        moved[..., :3, :3] = arm_deltas @ old_rot
+        heads = state.points[rows][:, fixed["heads"]]
         moved[..., :3, 3] = heads @ obj_inv[:3, :3].T + obj_inv[:3, 3]
         mats[:, bones] = moved
         src = np.arange(f) if len(channels) == f else np.zeros(f, int)

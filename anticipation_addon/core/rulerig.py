@@ -29,6 +29,7 @@ against :func:`.anticipation.rules_pose` on real clips), for about a tenth of th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -60,6 +61,18 @@ class RulePose:
     feet_count: np.ndarray          # (2,) contact points per foot
     feet_weight: np.ndarray         # (1, 2, 1) sqrt(feet_count) * metres per unit: the feet residual's scale
     active: dict[str, bool]         # side -> does this arm block
+
+
+@lru_cache(maxsize=8)
+def _lean_table(region: str) -> tuple[np.ndarray, bool]:
+    """Lean Away's full-control angles of :data:`SPINE` for ``region`` (read-only), and whether they are
+    linear in the control (so that each group's lean is a fixed vector times it)."""
+    lean1 = rules.lean_angles(1.0, region)
+    half = rules.lean_angles(0.5, region)
+    linear = all(abs(2.0 * float(half[j][0]) - float(lean1[j][0])) <= 1e-12 for j in SPINE)
+    table = np.array([float(lean1[j][0]) for j in SPINE])
+    table.flags.writeable = False
+    return table, linear
 
 
 class RuleRig:
@@ -216,15 +229,12 @@ class RuleRig:
         self.phi = rules.turn_angle_needed(setup.facing, setup.travel, setup.left)
         # Lean and turn angles are linear in their (clipped) control terms within 0..1 (Table I's limits
         # are the full-control values), so each group's angle sums are a fixed vector times the control.
-        lean1 = rules.lean_angles(1.0, setup.region)
+        lean1, self.linear = _lean_table(setup.region)
         turn1 = rules.turn_angles(1.0, self.phi)
-        half = rules.lean_angles(0.5, setup.region)
-        self.linear = all(abs(2.0 * float(half[j][0]) - float(lean1[j][0])) <= 1e-12 for j in SPINE)
-        self.lean_coef = np.array([float(lean1[j][0]) for j in SPINE]) @ self.spine_share      # (G,)
+        self.lean_coef = lean1 @ self.spine_share                                      # (G,)
         self.turn_coef = np.array([float(turn1[j][0]) for j in SPINE]) @ self.spine_share
-        spine3 = ("pelvis", "waist", "back")
-        self.torso_lean = sum(float(lean1[j][0]) for j in spine3)
-        self.torso_turn = sum(float(turn1[j][0]) for j in spine3)
+        self.torso_lean = float(lean1[:3].sum())     # pelvis, waist, back (SPINE's first three)
+        self.torso_turn = sum(float(turn1[j][0]) for j in ("pelvis", "waist", "back"))
         self.line = rules.block_line(setup.collision, setup.travel, setup.radius, setup.left, self.mpu)
         # Rz(t) R_lean(l) = sum_ij [1, sin t, 1 - cos t]_i [1, sin l, 1 - cos l]_j Z_i L_j (Rodrigues twice).
         ls = np.stack([np.eye(3), self.kl, self.kl @ self.kl])
