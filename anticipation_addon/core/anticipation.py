@@ -283,13 +283,23 @@ def inside_body(model: RigModel, world: np.ndarray, point: np.ndarray) -> str | 
     return None
 
 
+#: The points :func:`.frame.character_frame` uses.
+_FRAME_CUES = ("hip_l", "hip_r", "shoulder_l", "shoulder_r", "ankle_l", "ankle_r", "toe_tip_l", "toe_tip_r")
+
+
 def threat_setup(threat: Threat, model: RigModel, rig: PointRig) -> ThreatSetup:
     """The rules' view of ``threat`` on the frame of ``rig`` (the origination pose)."""
     mpu = model.metres_per_unit
     frame = getattr(rig, "_frame", None)
     if frame is None:
-        state = PoseState(rig.positions[None], np.broadcast_to(np.eye(3), (1, len(rig.bones), 3, 3)), {})
-        facing, left = character_frame(rig.points_dict(state))
+        # The cues character_frame reads, as points_dict would give them (roles, then attached points).
+        cues = {}
+        for k in _FRAME_CUES:
+            if k in rig.role_map:
+                cues[k] = rig.positions[rig.role_point(k)][None]
+            if k in rig.index:
+                cues[k] = rig.positions[rig.index[k]][None]
+        facing, left = character_frame(cues)
         frame = rig._frame = (facing[0], left[0])
     facing, left = frame
     travel = np.asarray(threat.direction, float)

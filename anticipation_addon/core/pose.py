@@ -132,6 +132,30 @@ class PointRig:
         #: (F, B, 4, 4) the frames this rig stands for (F = 1 for a single pose); ``world`` is the first.
         self.worlds = world[None] if world.ndim == 3 else world
         self.world = self.worlds[0]
+        # The rig's structure depends only on the skeleton, the role map and which bones carry the
+        # attached points: built once per skeleton and shared by every frame's rig.
+        cache = skel.__dict__.setdefault("_point_rig_structure", {})
+        key = (tuple((r, tuple(b)) for r, b in role_map.items()),
+               tuple((n, int(o)) for n, (o, _) in attached.items()))
+        struct = cache.get(key)
+        if struct is None:
+            struct = cache[key] = self._structure(skel, role_map, attached)
+        self.__dict__.update(struct)
+        nf = len(self.worlds)
+        heads = self.worlds[:, :, :3, 3][:, self.bones]
+        if attached:
+            extra = np.stack([np.broadcast_to(np.asarray(p, float), (nf, 3)) for _, p in attached.values()],
+                             axis=1)
+            heads = np.concatenate([heads, extra], axis=1)
+        #: (F, N, 3) the points on every frame; :attr:`positions` (N, 3) on the first.
+        self.frame_positions = heads[:, self._entry_order]
+        self.positions = self.frame_positions[0]
+        self.arm_lengths = {s: self._lengths(self.arm[s]) for s in SIDES}
+        self.leg_lengths = {s: self._lengths(self.leg[s]) for s in SIDES}
+
+    def _structure(self, skel: Skeleton, role_map: RoleMap, attached: dict[str, tuple[int, np.ndarray]]
+                   ) -> dict:
+        """The frame-independent part of the rig: bones, points, slices, joints, chains (read-only)."""
         chain = sorted({skel.index(b) for bones in role_map.values() for b in bones})
         with_anc = set(chain)
         for b in chain:
@@ -152,21 +176,18 @@ class PointRig:
             stack.extend(reversed(kids[b]))
         self.bones = order
         self.slot = {b: i for i, b in enumerate(self.bones)}
-        entries = []  # (owner rank, name, owner, position)
+        entries = []  # (owner rank, name, owner, position in the unsorted list: bone heads, then attached)
         for b in self.bones:
             owner = int(skel.parents[b]) if int(skel.parents[b]) in self.slot else -1
-            entries.append((owner, f"head:{skel.names[b]}", self.worlds[:, b, :3, 3]))
-        nf = len(self.worlds)
-        for name, (owner, p) in attached.items():
-            entries.append((int(owner), name, np.broadcast_to(np.asarray(p, float), (nf, 3))))
+            entries.append((owner, f"head:{skel.names[b]}", len(entries)))
+        for name, (owner, _p) in attached.items():
+            entries.append((int(owner), name, len(entries)))
         rank = {-1: -1, **self.slot}
         entries.sort(key=lambda e: rank[e[0]])  # stable: heads before attached points of the same owner
+        self._entry_order = np.array([e[2] for e in entries], int)
         self.names = [e[1] for e in entries]
         self.index = {n: i for i, n in enumerate(self.names)}
         self.owner = np.array([e[0] for e in entries], int)
-        #: (F, N, 3) the points on every frame; :attr:`positions` (N, 3) on the first.
-        self.frame_positions = np.stack([e[2] for e in entries], axis=1)
-        self.positions = self.frame_positions[0]
         self._desc = {b: self._descendants(b) for b in self.bones}
         owner_rank = np.array([rank[o] for o in self.owner])
         self.moved: dict[int, slice] = {}
@@ -187,11 +208,15 @@ class PointRig:
             self.joints[role] = list(zip(idx, w.tolist(), strict=True))
         self.arm = {s: self._chain(("shoulder_" + s, "elbow_" + s, "wrist_" + s)) for s in SIDES}
         self.leg = {s: self._chain(("hip_" + s, "knee_" + s, "ankle_" + s)) for s in SIDES}
-        self.arm_lengths = {s: self._lengths(self.arm[s]) for s in SIDES}
-        self.leg_lengths = {s: self._lengths(self.leg[s]) for s in SIDES}
         # Points the fixed feet carry: the ankle's head and everything the ankle bone carries.
+        self._head_index = {b: self.index[f"head:{skel.names[b]}"] for b in self.bones}
         self.foot_mask = {s: np.union1d(np.arange(len(self.names))[self.moved[self.leg[s][2]]],
                                         [self.head_point(self.leg[s][2])]) for s in SIDES}
+        for arr in (self._entry_order, self.owner, *self.foot_mask.values()):
+            arr.flags.writeable = False
+        return {k: self.__dict__[k] for k in ("bones", "slot", "_entry_order", "names", "index", "owner",
+                                              "_desc", "moved", "sub", "joints", "arm", "leg", "_head_index",
+                                              "foot_mask")}
 
     # ----------------------------------------------------------------------------------------------
     def _descendants(self, b: int) -> set[int]:
