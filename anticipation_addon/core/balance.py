@@ -27,7 +27,7 @@ Choices the paper leaves open, stated here:
   bounds) on coordinates scaled by the Gauss-Newton Hessian's diagonal: it confirms at once where
   Gauss-Newton has converged, and otherwise goes on until an iteration gains less than :data:`FTOL` of
   the objective.  The bounds replace a penalty whose kink made plain BFGS crawl along a bound for 15-35
-  evaluations on large threats; the median is now 3 evaluations of the pose model (see :func:`balance`).
+  evaluations on large threats; the median is now 3-4 evaluations of the pose model (see :func:`balance`).
 * The legs are kept in reach (the body is lowered where a leg could not reach its fixed ankle), so
   the feet do not move at all; ``err_footPos`` stays as a guard.
 """
@@ -47,14 +47,12 @@ WEIGHTS: dict[str, float] = {"bal": 100.0, "handPos": 10.0, "torsoOrient": 1.0, 
 PELVIS_SCALE_M: float = 0.1
 #: Penalty weight for control terms leaving 0..1 (a guard: the search keeps them in bounds).
 BOUND_WEIGHT: float = 100.0
-#: Weight of a small pull of the control terms toward the rules' values.  Recoil and swivel barely
-#: move the wrists or the torso, so without it they would be free directions of Eq. (1) and BFGS would
-#: wander along them; with it the search is well posed and converges in a few iterations.
-CONTROL_WEIGHT: float = 0.05
-#: The pull on recoil is stronger: raising the clavicles barely moves the wrists or the torso but does
-#: move the COM a little, so with the common weight the search would drop the rules' protective shrug
-#: for a sliver of balance (a medicine ball then ended with less clavicle elevation than a beach ball).
-RECOIL_WEIGHT: float = 0.2
+#: Weight of a pull of the control terms toward the rules' values.  Recoil and swivel barely move the
+#: wrists or the torso, so without it they would be free directions of Eq. (1) and the search would
+#: wander along them.  It also keeps what the rules protect: where the desired COM is out of reach, a
+#: weak pull (0.05) let the search trade the clavicles' shrug or a beach ball's far reach for a sliver of
+#: balance (a medicine ball then shrugged less than a beach ball; the search that stopped early hid it).
+CONTROL_WEIGHT: float = 0.2
 #: The search stops when one BFGS iteration lowers Eq. (1) by less than this fraction of its value.
 FTOL: float = 1e-2
 
@@ -115,7 +113,7 @@ def rule_residuals(pose, targets: Targets, metres_per_unit: float) -> dict[str, 
 
 _SQRT_WEIGHTS = {key: float(np.sqrt(w)) for key, w in WEIGHTS.items()}
 _SQRT_BOUND = float(np.sqrt(BOUND_WEIGHT))
-_SQRT_CONTROL = np.sqrt(np.array([CONTROL_WEIGHT, CONTROL_WEIGHT, RECOIL_WEIGHT] + [CONTROL_WEIGHT] * 4))
+_SQRT_CONTROL = float(np.sqrt(CONTROL_WEIGHT))
 
 
 def _stack(res: dict[str, np.ndarray], controls: np.ndarray, controls0: np.ndarray) -> np.ndarray:
@@ -189,8 +187,8 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
 
     Measured: on the bench's 30 threats on CMU 131, 3 evaluations of the pose model (median) instead of
     the L-BFGS-B-only search's 5.  On 81 threats over 9 frames of 4 clips, Eq. (1) ends within 10% of a
-    careful search (central differences, tight tolerances, several starts) for 75 (L-BFGS-B alone: 65),
-    with a median of 5 evaluations (L-BFGS-B alone: 6).
+    careful search (central differences, tight tolerances, several starts) for 79 (L-BFGS-B alone: 75),
+    with a median of 4 evaluations (L-BFGS-B alone: 5).
     """
     x0 = np.asarray(x0, float)
     n = len(x0)
