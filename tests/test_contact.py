@@ -16,6 +16,7 @@ from anticipation_addon.core.contact import (
     support_margin,
     support_margins,
     support_polygon,
+    support_polygons,
 )
 from anticipation_addon.core.rig import rest_world
 
@@ -270,3 +271,52 @@ def test_small_hull_matches_scipy_convex_hull():
             assert len(got) == len(ref)
             k = int(np.argmin(np.linalg.norm(ref - got[0], axis=1)))
             assert np.allclose(np.roll(ref, -k, axis=0), got)
+
+
+def _per_frame(feet, planted, ground=None, max_height=None):
+    return [support_polygon(feet, planted, f, ground, max_height) for f in range(len(feet["l"]))]
+
+
+def _assert_same_polygons(feet, planted, ground=None, max_height=None):
+    polys, counts = support_polygons(feet, planted, ground, max_height)
+    ref = _per_frame(feet, planted, ground, max_height)
+    assert counts.tolist() == [len(q) for q in ref]
+    for f, q in enumerate(ref):
+        np.testing.assert_array_equal(polys[f, :len(q)], q)     # vertex for vertex, in the same order
+        if len(q):
+            pad = np.broadcast_to(q[-1], (polys.shape[1] - len(q), 2))    # padded with its last vertex
+            np.testing.assert_array_equal(polys[f, len(q):], pad)
+
+
+@pytest.mark.parametrize("name", ["cmu_131_01_start_walk_stop_3dsmax", "eyesjapan_walk-03-sneak-yokoyama"])
+def test_batched_support_polygons_are_the_per_frame_hulls(name):
+    """Every frame's support polygon at once (the synthesis' per-frame balance) is each frame's own hull."""
+    c = clip(name)
+    sup = c.model.support(c.world, c.fps)
+    _assert_same_polygons(sup.foot_points, sup.planted, sup.ground, sup.contact_height)
+    _assert_same_polygons(sup.foot_points, sup.planted)
+    margins = support_margins(sup.com[:, :2], sup.foot_points, sup.planted, sup.ground, sup.contact_height)
+    ref = [support_margin(sup.com[f, :2], q) for f, q in
+           enumerate(_per_frame(sup.foot_points, sup.planted, sup.ground, sup.contact_height))]
+    np.testing.assert_allclose(margins, ref, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(-3, 3), st.integers(-3, 3), st.integers(0, 2)), min_size=10,
+                max_size=10), st.lists(st.booleans(), min_size=2, max_size=2), st.floats(0.1, 3.0))
+def test_batched_support_polygons_agree_on_degenerate_feet(pts, planted, scale):
+    """Repeated, collinear and lifted points (a coarse grid) give the per-frame hulls too."""
+    p = np.array(pts, float) * scale
+    feet = {"l": p[None, :5], "r": p[None, 5:]}
+    flags = {"l": np.array(planted[:1]), "r": np.array(planted[1:])}
+    _assert_same_polygons(feet, flags)
+    _assert_same_polygons(feet, flags, 0.0, 1.5 * scale)
+
+
+def test_batched_support_polygons_of_random_feet():
+    """Thousands of frames of random feet, some feet lifted: the same polygons as frame by frame."""
+    rng = np.random.default_rng(3)
+    feet = {s: rng.normal(size=(400, 5, 3)) for s in "lr"}
+    planted = {s: rng.random(400) < 0.7 for s in "lr"}
+    _assert_same_polygons(feet, planted)
+    _assert_same_polygons(feet, planted, -0.5, 0.8)

@@ -254,6 +254,91 @@ def support_polygon(foot_pts: dict[str, np.ndarray], planted: dict[str, np.ndarr
     return _hull_ccw(pts[:, :2])
 
 
+def support_polygons(foot_pts: dict[str, np.ndarray], planted: dict[str, np.ndarray],
+                     ground: float | None = None, max_height: float | None = None,
+                     frames: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`support_polygon` on every frame at once (Section IV, Fig. 5): (F, N, 2) padded polygons
+    and (F,) vertex counts; each polygon CCW from its lexicographically smallest vertex (as the per-frame
+    hull gives it), padded by repeating its last vertex.
+
+    The points of a frame are few (five per planted foot), so every point is tested against every other
+    in one batch: a point is a hull vertex when the directions to all the others leave a gap wider than
+    a half turn, and the vertices go counter-clockwise in the order of their directions from the
+    smallest point.  The polygons are the per-frame hulls' vertex for vertex; frames where rounding could
+    decide (a point on, or within rounding of, the line of a hull edge; two points the same after the
+    hull's rounding) take the per-frame hull.  ``frames`` defaults to the length of the feet's arrays.
+    """
+    sides = sorted(foot_pts)
+    n_f = int(frames) if frames is not None else (len(foot_pts[sides[0]]) if sides else 0)
+    pts = [np.asarray(foot_pts[s], float)[:n_f] for s in sides]
+    if not sides or sum(p.shape[1] for p in pts) > SMALL_HULL:
+        return _pad_polygons([support_polygon(foot_pts, planted, f, ground, max_height) for f in range(n_f)])
+    keeps = []
+    for s, p in zip(sides, pts, strict=True):
+        keep = np.repeat(np.asarray(planted[s], bool)[:n_f, None], p.shape[1], axis=1)
+        if ground is not None and max_height is not None and p.shape[1]:
+            low = p[..., 2] < ground + max_height
+            low[np.arange(n_f), p[..., 2].argmin(axis=1)] = True      # a planted foot keeps its lowest
+            keep &= low
+        keeps.append(keep)
+    xy = np.concatenate(pts, axis=1)[..., :2].round(12)       # (F, M, 2), as the per-frame hull rounds
+    valid = np.concatenate(keeps, axis=1)
+    m = xy.shape[1]
+    if m == 0:
+        return np.zeros((n_f, 0, 2)), np.zeros(n_f, int)
+    n = valid.sum(axis=1)
+    x, y = xy[..., 0], xy[..., 1]
+    # ang[f, i, j]: the direction from point i to point j of frame f (the supporting points only).
+    dx, dy = x[:, None, :] - x[:, :, None], y[:, None, :] - y[:, :, None]
+    pair = valid[:, None, :] & valid[:, :, None] & ~np.eye(m, dtype=bool)
+    same = np.any(pair & (dx == 0.0) & (dy == 0.0), axis=(1, 2))
+    ang = np.arctan2(dy, dx)
+    ang[~pair] = 10.0                                          # after every direction
+    # Each point's directions sorted, closed by the first a turn later, and the widest gap between them.
+    srt = np.sort(ang, axis=2)
+    srt = np.where(np.arange(m) >= (n - 1)[:, None, None], srt[..., :1] + 2.0 * np.pi, srt)
+    width = np.diff(srt, axis=2).max(axis=2, initial=0.0)      # (F, M)
+    vertex = valid & ((width > np.pi) | (n <= 2)[:, None])
+    unsure = np.any(valid & (np.abs(width - np.pi) <= 1e-9), axis=1) & (n >= 3)
+    counts = vertex.sum(axis=1)
+    slow = same | unsure | ((n >= 3) & (counts < 3))
+    # The smallest point (x, then y) first, then the other vertices by their direction from it.
+    xm = np.where(valid, x, np.inf)
+    start = np.argmin(np.where(xm == xm.min(axis=1, keepdims=True), y, np.inf), axis=1)
+    rows = np.arange(n_f)
+    key = np.where(vertex, ang[rows, start], np.inf)
+    key[rows, start] = -np.inf
+    order = np.argsort(key, axis=1)
+    counts[slow] = 0
+    width_all = max(int(counts.max(initial=0)), m if slow.any() else 0)
+    cols = np.minimum(np.arange(width_all)[None, :], np.maximum(counts - 1, 0)[:, None])
+    pad = xy[rows[:, None], np.take_along_axis(order, np.minimum(cols, m - 1), axis=1)]
+    pad[counts == 0] = 0.0
+    for f in np.flatnonzero(slow):
+        poly = support_polygon(foot_pts, planted, int(f), ground, max_height)
+        counts[f] = len(poly)
+        pad[f] = poly[-1] if len(poly) else 0.0
+        pad[f, :len(poly)] = poly
+    return np.ascontiguousarray(pad[:, :int(counts.max(initial=0))]), counts
+
+
+def _pad_polygons(polys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(F, N, 2) polygons padded by repeating their last vertex, and (F,) vertex counts."""
+    counts = np.array([len(q) for q in polys], int)
+    pad = np.zeros((len(polys), int(counts.max(initial=0)), 2))
+    for f, q in enumerate(polys):
+        if len(q):
+            pad[f, :len(q)] = q
+            pad[f, len(q):] = q[-1]
+    return pad, counts
+
+
+def padded_margins(xy: np.ndarray, polys: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(F,) :func:`support_margin` of points (F, 2) to padded polygons (F, N, 2) with ``counts`` vertices
+    (as :func:`support_polygons` gives them; NaN where a count is 0)."""
+    return _margins(np.asarray(xy, float)[:, :2], polys, np.asarray(counts, int))
+
+
 def _margins(p: np.ndarray, polys: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Signed margins (F,) of points (F, 2) to padded CCW polygons (F, N, 2) with ``counts`` vertices."""
     f, nmax = polys.shape[:2]
@@ -295,19 +380,13 @@ def support_margins(com_xy: np.ndarray, foot_pts: dict[str, np.ndarray], planted
                     ground: float | None = None, max_height: float | None = None) -> np.ndarray:
     """(F,) :func:`support_margin` of the ground-projected COM (F, 2) on every frame (Section IV).
 
-    NaN on frames with no planted foot.  The hulls are built per frame; the distances are vectorised.
+    NaN on frames with no planted foot.  Hulls and distances are vectorised over the frames
+    (:func:`support_polygons`).
     """
     com_xy = np.asarray(com_xy, float)[:, :2]
-    polys = [support_polygon(foot_pts, planted, f, ground, max_height) for f in range(len(com_xy))]
-    return polygon_margins(com_xy, polys)
+    return padded_margins(com_xy, *support_polygons(foot_pts, planted, ground, max_height, len(com_xy)))
 
 
 def polygon_margins(xy: np.ndarray, polys: list[np.ndarray]) -> np.ndarray:
     """(F,) :func:`support_margin` of points (F, 2) to one CCW polygon per frame (NaN where it is empty)."""
-    counts = np.array([len(q) for q in polys], int)
-    pad = np.zeros((len(polys), int(counts.max(initial=0)), 2))
-    for f, q in enumerate(polys):
-        if len(q):
-            pad[f, :len(q)] = q
-            pad[f, len(q):] = q[-1]
-    return _margins(np.asarray(xy, float)[:, :2], pad, counts)
+    return _margins(np.asarray(xy, float)[:, :2], *_pad_polygons(polys))
