@@ -11,10 +11,17 @@ import pytest
 from conftest import import_clip, reset_blender
 
 from anticipation_addon import compat
-from anticipation_addon.adapters.action_io import action_fcurves, read_pose_channels, write_action
+from anticipation_addon.adapters.action_io import (
+    SampledChannels,
+    action_fcurves,
+    pose_channels_from,
+    read_pose_channels,
+    sample_pose_channels,
+    write_action,
+)
 from anticipation_addon.adapters.armature import skeleton_from_armature
 from anticipation_addon.core import fk
-from anticipation_addon.core.rotations import to_quaternions
+from anticipation_addon.core.rotations import quaternion_multiply, to_quaternions
 
 ROUND_TRIP_TOL = 1e-5  # of the character's height
 
@@ -313,3 +320,62 @@ def test_bad_input_gives_clear_errors():
     empty = bpy.data.objects.new("Empty", None)
     with pytest.raises(ValueError, match="not an armature"):
         read_pose_channels(empty)
+
+
+def test_writing_over_a_source_keeps_its_keys_where_the_pose_is_the_source():
+    """Written from a source as the bake writes (``unkeyed``, ``source``, ``source_values``): where the pose
+    is the source's, every rotation key is the source's own value, bit for bit; the changed frames are
+    converted from the pose; a bone whose keyed angles jump by a full turn right after the changed frames
+    is converted throughout instead, continuous; naming the changed frames (``changed``) gives the same
+    keys as comparing every frame; the channels the source does not key and the pose leaves are not
+    written."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
+    source, missing = pose_channels_from(sampled, skel)
+    lo, hi = 300, 340
+    pose = source.copy()
+    turn = to_quaternions(np.array([0.03, -0.02, 0.05]), "XYZ")
+    pose.rotation[lo:hi] = quaternion_multiply(turn, pose.rotation[lo:hi])   # every bone, on [lo, hi)
+    jump = skel.index("LeftElbow")
+    values = {prop: v.copy() for prop, v in sampled.values.items()}
+    values["rotation_euler"][hi:, jump, 0] += 2.0 * np.pi   # the same rotations, keyed a turn further on
+    jumped = SampledChannels(sampled.frames, values, sampled.keyed)
+    kw = {"skel": skel, "unkeyed": missing, "source": source, "source_values": jumped}
+    keys = keys_snapshot(write_action(obj, "compared", pose, **kw), obj)
+    named = write_action(obj, "named", pose, changed=np.arange(lo, hi), **kw)
+    assert_same_keys(keys, keys_snapshot(named, obj))
+    assert set(keys) == set(keys_snapshot(obj.animation_data.action, obj))
+    outside = np.r_[0:lo, hi:len(pose.frames)]
+    for i, (name, mode) in enumerate(zip(skel.names, skel.rotation_modes, strict=True)):
+        rot = np.stack([keys[(f'pose.bones["{name}"].rotation_euler', k)][1::2] for k in range(3)], axis=-1)
+        q = to_quaternions(rot.astype(float), mode)
+        assert np.all(np.abs(np.abs(np.sum(q * pose.rotation[:, i], axis=-1)) - 1.0) < 1e-5), name
+        if i == jump:
+            assert np.abs(np.diff(rot, axis=0)).max() < 1.0           # continuous, unlike its source keys
+            assert np.abs(rot[-1] - values["rotation_euler"][-1, i]).max() > 6.0
+        else:
+            assert np.array_equal(rot[outside], values["rotation_euler"][outside, i].astype(np.float32)), name
+
+
+def test_reading_as_many_frames_as_there_are_keys_but_between_them_matches_blender():
+    """Frames as many as the keys yet between them (each curve's keys read once for every test) take
+    Blender's own interpolation; frames on the keys take the keys' values, bit for bit."""
+    obj = import_clip("eyesjapan_walk-03-sneak-yokoyama")
+    skel = skeleton_from_armature(obj)
+    curves = action_fcurves(obj.animation_data.action, obj)
+    first, last = (int(f) for f in obj.animation_data.action.frame_range)
+    on = np.arange(first, last + 1, dtype=float)
+    assert {len(fc.keyframe_points) for fc in curves} == {len(on)}
+    between = on - 0.375
+    keyed = sample_pose_channels(obj, frames=on, skel=skel)
+    read = sample_pose_channels(obj, frames=between, skel=skel)
+    check = np.r_[0:3, 200:203, len(on) - 3:len(on)]
+    for fc in curves:
+        bone, prop = fc.data_path.split('"')[1], fc.data_path.rsplit(".", 1)[1]
+        i, k = skel.index(bone), fc.array_index
+        co = np.empty(2 * len(on), dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        assert np.array_equal(keyed.values[prop][:, i, k], co[1::2]), fc.data_path
+        theirs = [fc.evaluate(f) for f in between[check]]
+        np.testing.assert_allclose(read.values[prop][check, i, k], theirs, rtol=0, atol=1e-5)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import bpy
@@ -341,3 +342,55 @@ def test_pose_of_the_wrong_size_is_refused():
     skel = skeleton_from_armature(obj)
     with pytest.raises(ValueError, match="expected"):
         fk.pose_matrices(skel, PoseChannels.rest_pose(len(skel) - 1, np.arange(3.0)))
+
+
+def _chained(skel: Skeleton, pose: PoseChannels) -> np.ndarray:
+    """(F, B, 4, 4) world matrices chained bone by bone, the textbook way (every bone the usual case):
+    ``object @ ... @ parent's offset @ basis @ offset @ basis``."""
+    basis = fk.basis_matrices(skel, pose)
+    offs = fk.offset_matrices(skel)
+    out = np.empty_like(basis)
+    for i, p in enumerate(skel.parents):
+        out[:, i] = (skel.object_matrix if p < 0 else out[:, p]) @ offs[i] @ basis[:, i]
+    return out
+
+
+def test_long_clips_are_chained_in_blocks_that_give_every_frame_its_matrices():
+    """A long clip is computed a block of frames at a time: any frame's matrices do not depend on how many
+    frames are computed with it (a clip of 1000 frames, its first 401, one frame alone), and they are
+    the bone-by-bone chain's."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    pose, _ = read_pose_channels(obj)
+    rng = np.random.default_rng(5)
+    pose.location[:] += rng.normal(scale=0.5, size=pose.location.shape)   # every bone moved, not just one
+    height = rest_height(skel)
+    whole, arm = fk.world_matrices(skel, pose), fk.pose_matrices(skel, pose)
+    np.testing.assert_allclose(whole, _chained(skel, pose), rtol=0, atol=1e-9 * height)
+    tol = 1e-12 * height
+
+    def part(a: int, b: int) -> PoseChannels:
+        return PoseChannels(pose.frames[a:b], pose.location[a:b], pose.rotation[a:b], pose.scale[a:b])
+
+    for a, b in ((0, 401), (401, 402), (380, 900), (len(pose) - 3, len(pose))):
+        np.testing.assert_allclose(fk.world_matrices(skel, part(a, b)), whole[a:b], rtol=0, atol=tol)
+        np.testing.assert_allclose(fk.pose_matrices(skel, part(a, b)), arm[a:b], rtol=0, atol=tol)
+
+
+def test_a_skeleton_read_again_or_changed_gets_its_own_matrices():
+    """Forward kinematics keeps its per-skeleton constants by the skeleton's contents: another read of the
+    same armature gives the same matrices, and a skeleton that differs (here its bones' connections,
+    which decide whether their locations count) gives its own."""
+    obj = import_clip("cmu_02_01_walk")
+    skel = skeleton_from_armature(obj)
+    pose, _ = read_pose_channels(obj)
+    rng = np.random.default_rng(6)
+    pose.location[:] = rng.normal(scale=0.5, size=pose.location.shape)
+    first = fk.world_matrices(skel, pose)
+    assert np.array_equal(fk.world_matrices(skeleton_from_armature(obj), pose), first)
+    assert skel.connected.any()
+    loose = dataclasses.replace(skel, connected=np.zeros_like(skel.connected))
+    tol = 1e-9 * rest_height(skel)
+    np.testing.assert_allclose(fk.world_matrices(loose, pose), _chained(loose, pose), rtol=0, atol=tol)
+    assert np.abs(fk.world_matrices(loose, pose) - first).max() > 0.2
+    np.testing.assert_allclose(fk.world_matrices(skel, pose), _chained(skel, pose), rtol=0, atol=tol)

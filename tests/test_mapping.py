@@ -418,3 +418,24 @@ def test_missing_roles_ignores_absent_optional_roles():
 ])
 def test_side_of(name, side):
     assert side_of(name) == side
+
+
+def test_a_skeleton_mapped_again_gets_a_fresh_map_and_an_edited_one_a_new_map():
+    """:func:`auto_map` keeps its recent results by the skeleton's contents: a skeleton equal in every
+    field (another read of the same armature) gets the same map as a copy the caller may change, and a
+    skeleton whose rest pose or names changed, even in place, is mapped afresh."""
+    skel = clip_skeleton("cmu_02_01_walk")
+    first = auto_map(skel)
+    first["hip_l"].append("not a bone")
+    first["pelvis"] = []
+    assert_map(auto_map(dataclasses.replace(skel)), MB_CMU)    # an equal skeleton, another object
+    edited = dataclasses.replace(skel, rest=skel.rest.copy(), tails=skel.tails.copy())
+    assert_map(auto_map(edited), MB_CMU)
+    flip = mirrored(skel)
+    edited.rest[:] = flip.rest        # reflected in place: the same object, other contents
+    edited.tails[:] = flip.tails
+    got = auto_map(edited)
+    assert got["hip_l"] == ["RightUpLeg"] and got["wrist_l"] == ["RightHand"]
+    anon = renamed(skel, [f"b{i:03d}" for i in range(len(skel))])
+    assert_map(in_names(skel, anon, auto_map(anon)), MB_CMU)
+    assert_map(auto_map(skel), MB_CMU)

@@ -12,6 +12,7 @@ Not evaluated: NLA strips and tracks, drivers, constraints, the action's influen
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -34,6 +35,13 @@ _FRAME_TOL = 1e-4
 
 def _unescape(name: str) -> str:
     return re.sub(r"\\(.)", r"\1", name)
+
+
+@functools.lru_cache(maxsize=4096)
+def _bone_property(data_path: str) -> tuple[str, str] | None:
+    """(bone name, property) of a pose bone channel's data path, None for any other path."""
+    m = _PATH.match(data_path)
+    return None if m is None else (_unescape(m.group(1)), m.group(2))
 
 
 def _bone_path(bone: str, prop: str) -> str:
@@ -62,23 +70,26 @@ def _default_frames(action: bpy.types.Action) -> np.ndarray:
     return np.arange(first, max(first, last) + 1, dtype=float)
 
 
-def _fcurve_values(fc, frames: np.ndarray) -> np.ndarray | None:
+def _fcurve_values(fc, frames: np.ndarray, co: np.ndarray | None = None) -> np.ndarray | None:
     """The curve's values on ``frames`` (None when the curve does nothing: muted or without keys).
 
     Fast paths: keys on every requested frame (the key values are the curve's values there, whatever
     the interpolation), or an all-linear curve with constant extrapolation (``np.interp``); otherwise
-    Blender's own ``fcurve.evaluate``.
+    Blender's own ``fcurve.evaluate``.  ``co``: the curve's keys (``foreach_get('co')``, float32) when
+    the caller has read them (an unmuted curve without modifiers).
     """
-    if fc.mute:
-        return None
-    points = fc.keyframe_points
-    n = len(points)
-    if n == 0:
-        return None if not len(fc.modifiers) else np.array([fc.evaluate(f) for f in frames])
-    if len(fc.modifiers):
-        return np.array([fc.evaluate(f) for f in frames])
-    co = np.empty(2 * n, dtype=np.float32)
-    points.foreach_get("co", co)
+    if co is None:
+        if fc.mute:
+            return None
+        points = fc.keyframe_points
+        n = len(points)
+        if n == 0:
+            return None if not len(fc.modifiers) else np.array([fc.evaluate(f) for f in frames])
+        if len(fc.modifiers):
+            return np.array([fc.evaluate(f) for f in frames])
+        co = np.empty(2 * n, dtype=np.float32)
+        points.foreach_get("co", co)
+    n = len(co) // 2
     kx, ky = co[0::2].astype(float), co[1::2].astype(float)
     if n == len(frames) and np.array_equal(kx, frames) and np.all(kx[1:] > kx[:-1]):
         return ky  # one key on each frame read, in order (a whole clip read)
@@ -86,7 +97,7 @@ def _fcurve_values(fc, frames: np.ndarray) -> np.ndarray | None:
     if np.all(np.abs(kx[pos] - frames) <= _FRAME_TOL) and np.all(np.diff(kx) > 0):
         return ky[pos]
     interp = np.empty(n, dtype=_ENUM_DTYPE)
-    points.foreach_get("interpolation", interp)
+    fc.keyframe_points.foreach_get("interpolation", interp)
     if fc.extrapolation == "CONSTANT" and np.all(interp == _linear_enum()) and np.all(np.diff(kx) > 0):
         return np.interp(frames, kx, ky)
     return np.array([fc.evaluate(f) for f in frames])
@@ -154,32 +165,129 @@ def sample_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None 
     index = {n: i for i, n in enumerate(names)}
     curves: dict[str, list[tuple[int, int, object]]] = {}   # prop -> (bone, array index, curve)
     for fc in action_fcurves(action, obj):
-        m = _PATH.match(fc.data_path)
-        if m is None:
-            continue
-        bone = index.get(_unescape(m.group(1)))
+        channel = _bone_property(fc.data_path)
+        bone = None if channel is None else index.get(channel[0])
         if bone is not None:
-            curves.setdefault(m.group(2), []).append((bone, fc.array_index, fc))
+            curves.setdefault(channel[1], []).append((bone, fc.array_index, fc))
 
     n_frames, n_bones = len(frames), len(names)
     props = {"location": 3, "scale": 3}
     props.update(_ROTATION_PROP[mode] for mode in sorted(set(skel.rotation_modes)))
-    values, keyed = {}, {}
+    work: list[tuple[str, int, int, object]] = []   # (prop, bone, array index, curve) of the curves read
     for prop, width in props.items():
-        base = _rest_values(n_bones, prop, width) if unkeyed == "rest" else _current(obj, names, prop, width)
-        vals = np.repeat(base[None], n_frames, axis=0)
-        kd = np.zeros(n_bones, dtype=bool)
         latest: dict[tuple[int, int], object] = {}   # a duplicated (path, index) curve: the last one counts
         for bone, k, fc in curves.get(prop, ()):
             if 0 <= k < width:
                 latest[bone, k] = fc
-        for (bone, k), fc in latest.items():
-            v = _fcurve_values(fc, frames)
-            if v is not None:
-                vals[:, bone, k] = v
-                kd[bone] = True
-        values[prop], keyed[prop] = vals, kd
+        work += [(prop, bone, k, fc) for (bone, k), fc in latest.items()]
+    # Every curve's keys in one buffer (one foreach_get each); a curve with one key on each frame read,
+    # in order, holds its values there.  The others go through _fcurve_values with the keys read.
+    full, rest = [], []   # indices into work: unmuted curves without modifiers, with / without F keys
+    for i, (_, _, _, fc) in enumerate(work):
+        if fc.mute:
+            continue
+        n = len(fc.keyframe_points)
+        if len(fc.modifiers) or n != n_frames:
+            rest.append(i)
+        else:
+            full.append(i)
+    buf = np.empty((len(full), 2 * n_frames), dtype=np.float32)
+    for r, i in enumerate(full):
+        work[i][3].keyframe_points.foreach_get("co", buf[r])
+    increasing = bool(np.all(frames[1:] > frames[:-1]))
+    frames32 = frames.astype(np.float32)
+    if not increasing:
+        direct = np.zeros(len(full), bool)
+    elif np.array_equal(frames32, frames):   # compared as float32: the same test, without conversions
+        direct = np.all(buf[:, 0::2] == frames32, axis=1)
+    else:
+        direct = np.all(buf[:, 0::2] == frames, axis=1)
+    found: dict[str, list[tuple[int, int, int]]] = {}   # prop -> (bone, index, row of buf)
+    other: list[tuple[int, np.ndarray]] = []           # (index into work, values) of the other curves
+    for r, i in enumerate(full):
+        if direct[r]:
+            prop, bone, k, _ = work[i]
+            found.setdefault(prop, []).append((bone, k, r))
+        else:
+            other.append((i, _fcurve_values(work[i][3], frames, buf[r])))
+    other += [(i, _fcurve_values(work[i][3], frames)) for i in rest]
+    other = [(i, v) for i, v in other if v is not None]   # None: muted, or no keys
+    written = {prop: len(hits) for prop, hits in found.items()}
+    for i, _ in other:
+        written[work[i][0]] = written.get(work[i][0], 0) + 1
+    values, keyed = {}, {}
+    for prop, width in props.items():
+        keyed[prop] = np.zeros(n_bones, dtype=bool)
+        values[prop] = np.empty((n_frames, n_bones, width))
+        if written.get(prop, 0) < n_bones * width:   # some channels take the unkeyed value
+            values[prop][:] = (_rest_values(n_bones, prop, width) if unkeyed == "rest"
+                               else _current(obj, names, prop, width))
+    for prop, hits in found.items():
+        bones, ks, rows = (np.array(c, dtype=int) for c in zip(*hits, strict=True))
+        width = props[prop]
+        if len(hits) == n_bones * width:   # every channel: one transposed copy, in channel order
+            order = np.argsort(bones * width + ks)
+            values[prop].reshape(n_frames, n_bones * width)[:] = buf[rows[order], 1::2].T
+        else:
+            values[prop][:, bones, ks] = buf[rows, 1::2].T
+        keyed[prop][bones] = True
+    for i, v in other:
+        prop, bone, k, _ = work[i]
+        values[prop][:, bone, k] = v
+        keyed[prop][bone] = True
     return SampledChannels(frames=frames, values=values, keyed=keyed)
+
+
+#: The terms of the Hamilton product ``a * b`` (w, x, y, z), as :func:`..core.rotations.quaternion_multiply`
+#: sums them: per output component, (sign, component of a, component of b), left to right.
+_PRODUCT_TERMS = (((1, 0, 0), (-1, 1, 1), (-1, 2, 2), (-1, 3, 3)),
+                  ((1, 0, 1), (1, 1, 0), (1, 2, 3), (-1, 3, 2)),
+                  ((1, 0, 2), (-1, 1, 3), (1, 2, 0), (1, 3, 1)),
+                  ((1, 0, 3), (1, 1, 2), (-1, 2, 1), (1, 3, 0)))
+_AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+
+def _sparse_product(a: list, b: list) -> list:
+    """``quaternion_multiply(a, b)`` on quaternions given by components, ``None`` for an exact zero: the
+    same products and sums in the same order, the zero terms left out (they add nothing)."""
+    out = []
+    for terms in _PRODUCT_TERMS:
+        acc = None
+        for sign, i, j in terms:
+            if a[i] is None or b[j] is None:
+                continue
+            t = a[i] * b[j]
+            acc = (t if sign > 0 else -t) if acc is None else (acc + t if sign > 0 else acc - t)
+        out.append(acc)
+    return out
+
+
+def _quaternions(values: np.ndarray, mode: str, out: np.ndarray | None = None) -> np.ndarray:
+    """:func:`..core.rotations.to_quaternions` of ``values`` in ``mode`` (into ``out`` when given), bit for
+    bit; for an Euler mode without its zero products and with one cosine and one sine call for all three
+    angles (reading a clip converts every bone's rotation on every frame)."""
+    if mode not in EULER_MODES or values.shape[-1] != 3:
+        q = to_quaternions(values, mode)
+        if out is None:
+            return q
+        out[...] = q
+        return out
+    half = 0.5 * np.asarray(values, dtype=float)
+    cos, sin = np.cos(half), np.sin(half)
+    q = None
+    for axis in (_AXIS[c] for c in mode):   # q = q_c(γ) q_b(β) q_a(α), as to_quaternions builds it
+        elemental = [cos[..., axis], None, None, None]
+        elemental[1 + axis] = sin[..., axis]
+        q = elemental if q is None else _sparse_product(elemental, q)
+    if out is None:
+        out = np.empty(values.shape[:-1] + (4,))
+    for i, comp in enumerate(q):
+        out[..., i] = 0.0 if comp is None else comp
+    return out
+
+
+#: Frames converted at a time by :func:`pose_channels_from`: the temporaries of a block stay in cache.
+_BLOCK = 256
 
 
 def pose_channels_from(sampled: SampledChannels, skel: Skeleton
@@ -190,13 +298,18 @@ def pose_channels_from(sampled: SampledChannels, skel: Skeleton
     n_frames, n_bones = len(frames), len(names)
     location, loc_keyed = values["location"], keyed["location"]
     scale, scale_keyed = values["scale"], keyed["scale"]
-    rotation = np.zeros((n_frames, n_bones, 4))
+    rotation = np.empty((n_frames, n_bones, 4))   # every bone has a rotation mode
     rot_keyed = np.zeros(n_bones, dtype=bool)
     modes = skel.rotation_modes
     for mode in sorted(set(modes)):
         prop = _ROTATION_PROP[mode][0]
         idx = np.array([i for i, m in enumerate(modes) if m == mode])
-        rotation[:, idx] = to_quaternions(values[prop][:, idx], mode)
+        for f0 in range(0, n_frames, _BLOCK):
+            block = slice(f0, f0 + _BLOCK)
+            if len(idx) == n_bones:
+                _quaternions(values[prop][block], mode, out=rotation[block])
+            else:
+                rotation[block, idx] = _quaternions(values[prop][block, idx], mode)
         rot_keyed[idx] = keyed[prop][idx]
 
     missing: dict[str, list[str]] = {}
@@ -233,36 +346,54 @@ def read_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None = 
     return pose_channels_from(sample_pose_channels(obj, action, frames, unkeyed, skel), skel)
 
 
+@dataclass
+class _Rotations:
+    """The rotation keys of n bones in one mode: ``base[:, cols]`` (F, n, width) with ``patches`` put over
+    it in order: (first frame, end frame, values (frames, m, width), which m of the n bones (bool (n,), or
+    None for all))."""
+
+    base: np.ndarray
+    cols: np.ndarray
+    patches: list[tuple[int, int, np.ndarray, np.ndarray | None]]
+
+
 def _rotation_values(pose: PoseChannels, bones: np.ndarray, mode: str, source: PoseChannels | None,
-                     source_values: SampledChannels | None) -> np.ndarray:
-    """(F, len(bones), width) rotation values in ``mode``: the source's own where the pose is the source's
-    (see :func:`write_action`), converted from the pose's quaternions elsewhere."""
+                     source_values: SampledChannels | None, differs: np.ndarray | None = None) -> _Rotations:
+    """Rotation keys in ``mode`` for ``bones``: the source's own where the pose is the source's (see
+    :func:`write_action`), converted from the pose's quaternions elsewhere.  ``differs``: (F, B) where
+    ``pose.rotation != source.rotation`` (any component), when the caller has it."""
     prop = _ROTATION_PROP[mode][0]
     raw = None if source_values is None else source_values.values.get(prop)
     if (raw is None or source is None or mode == "AXIS_ANGLE" or len(source.frames) != len(pose.frames)
             or not np.array_equal(source.frames, pose.frames)):
-        return from_quaternions(pose.rotation[:, bones], mode)
-    vals = np.array(raw[:, bones], dtype=float)
-    changed = np.any(pose.rotation[:, bones] != source.rotation[:, bones], axis=(1, 2))
+        return _Rotations(from_quaternions(pose.rotation[:, bones], mode), np.arange(len(bones)), [])
+    if differs is None:
+        changed = np.any(pose.rotation[:, bones] != source.rotation[:, bones], axis=(1, 2))
+    else:
+        changed = np.any(differs[:, bones], axis=1)
     edges = np.flatnonzero(np.diff(np.concatenate([[0], changed.astype(np.int8), [0]])))
+    out = _Rotations(raw, bones, [])
     whole = np.zeros(len(bones), bool)     # bones converted over the whole clip instead
     for a, b in zip(edges[::2], edges[1::2], strict=True):      # runs of changed frames [a, b)
-        conv = from_quaternions(pose.rotation[a:b, bones], mode, previous=vals[a - 1] if a > 0 else None)
-        if b < len(vals):   # the converted run must meet the source's values again (no wrap, no sign flip)
-            meets = (np.all(np.abs(conv[-1] - vals[b]) <= np.pi, axis=-1) if mode in EULER_MODES
-                     else np.sum(conv[-1] * vals[b], axis=-1) >= 0.0)
+        before = raw[a - 1, bones] if a > 0 else None
+        conv = from_quaternions(pose.rotation[a:b, bones], mode, previous=before)
+        if b < len(raw):   # the converted run must meet the source's values again (no wrap, no sign flip)
+            after = raw[b, bones]
+            meets = (np.all(np.abs(conv[-1] - after) <= np.pi, axis=-1) if mode in EULER_MODES
+                     else np.sum(conv[-1] * after, axis=-1) >= 0.0)
             whole |= ~meets
-        vals[a:b] = conv
+        out.patches.append((int(a), int(b), conv, None))
     if whole.any():   # where the source itself jumps right after the window: convert that bone throughout
-        vals[:, whole] = from_quaternions(pose.rotation[:, bones[whole]], mode)
-    return vals
+        out.patches.append((0, len(raw), from_quaternions(pose.rotation[:, bones[whole]], mode), whole))
+    return out
 
 
 def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: list[str] | None = None,
                  assign: bool = False, key_types: np.ndarray | None = None,
                  skel: Skeleton | None = None, unkeyed: dict[str, list[str]] | None = None,
                  source: PoseChannels | None = None,
-                 source_values: SampledChannels | None = None) -> bpy.types.Action:
+                 source_values: SampledChannels | None = None,
+                 changed: np.ndarray | None = None) -> bpy.types.Action:
     """A NEW action named ``name`` (Blender adds ``.001`` if taken) holding ``pose`` for ``bones``.
 
     One linear key per frame per channel, written with ``keyframe_points.add`` + ``foreach_set``
@@ -284,6 +415,8 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     ``source``; on the frames where ``pose``
     equals ``source`` the rotation keys then take the source's own values (byte for byte what it keyed,
     and no conversion), and only the frames in between are converted, continuous with them.
+    ``changed``: indices of the frames where ``pose`` may differ from ``source`` (the caller guarantees
+    the other frames are the source's, bit for bit); by default every frame is compared.
     Section III-B.
     """
     skel = skeleton_from_armature(obj) if skel is None else skel
@@ -306,74 +439,119 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
             raise ValueError(f"key_types has shape {key_types.shape}, the pose has {n} frames")
         types = key_types.astype(_ENUM_DTYPE)
     idx = np.array([skel.index(b) for b in names], dtype=int)
+    if source is not None and len(source.frames) != len(pose.frames):
+        raise ValueError("source and pose must be read on the same frames")
 
     pose_bones = obj.pose.bones
     modes = [pose_bones[b].rotation_mode for b in names]
-    # Every curve's values, (F, C) float32, in writing order: per bone location, rotation, scale.
-    blocks: list[np.ndarray] = []
-    curves: list[tuple[str, int, str]] = []   # (data path, index, group)
-    rot_values: dict[int, np.ndarray] = {}
+    # Where the pose differs from the source at all (bit for bit): only those frames are compared with
+    # tolerances below, and only there are rotations converted rather than taken from the source.
+    differs = rows = None   # (F, B) rotations not the source's; the frames where anything is not
+    if source is not None:
+        at = slice(None) if changed is None else np.unique(np.asarray(changed, dtype=int))
+        rot = np.any(pose.rotation[at] != source.rotation[at], axis=2)
+        moved = (np.any(rot, axis=1) | np.any(pose.location[at] != source.location[at], axis=(1, 2))
+                 | np.any(pose.scale[at] != source.scale[at], axis=(1, 2)))
+        if changed is None:
+            differs, rows = rot, np.flatnonzero(moved)
+        else:
+            differs = np.zeros(pose.rotation.shape[:2], dtype=bool)
+            differs[at] = rot
+            rows = at[moved]
+    rot_values: dict[int, tuple[_Rotations, int]] = {}   # j -> (its mode's rotation keys, its position)
     for mode in sorted(set(modes)):
         sel = [j for j, m in enumerate(modes) if m == mode]
-        vals = _rotation_values(pose, idx[sel], mode, source, source_values)
+        rots = _rotation_values(pose, idx[sel], mode, source, source_values, differs)
         for k, j in enumerate(sel):
-            rot_values[j] = vals[:, k]
+            rot_values[j] = (rots, k)
     # Locations agree to float rounding of the armature's size (keys are float32 anyway).
     loc_tol = 1e-6 * max(1.0, float(np.abs(skel.rest[:, :3, 3]).max()), float(np.abs(skel.tails).max()))
     same: dict[str, np.ndarray] = {}
-    if unkeyed is not None and source is not None and len(source.frames) == len(pose.frames):
-        # Per bone: does the pose leave each channel as the source reads it (on every frame)?
-        same["rotation"] = np.all(np.abs(np.einsum("fbi,fbi->fb", pose.rotation, source.rotation))
-                                  >= 1.0 - 1e-12, axis=0)
-        same["location"] = np.all(np.abs(pose.location - source.location) <= loc_tol, axis=(0, 2))
-        same["scale"] = np.all(np.abs(pose.scale - source.scale) <= 1e-6, axis=(0, 2))
+    if unkeyed is not None and source is not None:
+        # Per bone: does the pose leave each channel as the source reads it (on every frame)?  Where it
+        # is the source's, bit for bit, it does; the other frames are compared to rounding.
+        p_rot, s_rot = pose.rotation[rows], source.rotation[rows]
+        same["rotation"] = np.all(np.abs(np.einsum("fbi,fbi->fb", p_rot, s_rot)) >= 1.0 - 1e-12, axis=0)
+        same["location"] = np.all(np.abs(pose.location[rows] - source.location[rows]) <= loc_tol, axis=(0, 2))
+        same["scale"] = np.all(np.abs(pose.scale[rows] - source.scale[rows]) <= 1e-6, axis=(0, 2))
 
-    def shows(bone: str, i: int, channel: str) -> bool:
-        """Does the pose bone hold the source's value now (what Blender shows for an unkeyed channel)?"""
-        pb = obj.pose.bones[bone]
+    # Per channel and bone (skeleton order): not written, because the source does not key it, the pose
+    # leaves it as the source reads it, and the pose bone holds that value now (what Blender shows).
+    skip = {c: np.zeros(n_bones, dtype=bool) for c in ("location", "rotation", "scale")}
+    for channel, out in skip.items():
+        if not same:
+            break
+        cand = same[channel] & np.array([channel in unkeyed.get(b, ()) for b in skel.names], dtype=bool)
+        if not cand.any():
+            continue
         if channel == "rotation":
-            mode = pb.rotation_mode
-            cur = to_quaternions(np.array(getattr(pb, _ROTATION_PROP[mode][0]), float), mode)
-            return bool(abs(float(np.dot(cur, source.rotation[0, i]))) >= 1.0 - 1e-9)
-        tol = 1e-6 if channel == "scale" else loc_tol
-        now = np.array(getattr(pb, channel), float)
-        return bool(np.all(np.abs(now - getattr(source, channel)[0, i]) <= tol))
+            for i in np.flatnonzero(cand):
+                mode = pose_bones[skel.names[i]].rotation_mode
+                prop, width = _ROTATION_PROP[mode]
+                cur = to_quaternions(_current(obj, [skel.names[i]], prop, width)[0], mode)
+                out[i] = abs(float(np.dot(cur, source.rotation[0, i]))) >= 1.0 - 1e-9
+        else:
+            tol = 1e-6 if channel == "scale" else loc_tol
+            now = _current(obj, skel.names, channel, 3)
+            out[:] = cand & np.all(np.abs(now - getattr(source, channel)[0]) <= tol, axis=1)
 
-    def unchanged(bone: str, i: int, channel: str) -> bool:
-        return (bool(same) and channel in unkeyed.get(bone, ()) and bool(same[channel][i])
-                and shows(bone, i, channel))
+    curves: list[tuple[str, int, str]] = []   # (data path, index, group), in writing order
+    # Where each curve's values come from: rows of the key buffer per source array and its columns.
+    parts: dict[int, tuple[np.ndarray, list[int], list[int], list[int]]] = {}   # id -> (array, rows, b, k)
 
-    if source is not None and len(source.frames) != len(pose.frames):
-        raise ValueError("source and pose must be read on the same frames")
+    placed: dict[int, tuple[_Rotations, list[int], list[int], list[int]]] = {}   # id -> (rots, rows, pos, k)
+
+    def take(array: np.ndarray, bone: int, width: int) -> None:
+        entry = parts.setdefault(id(array), (array, [], [], []))
+        entry[1].extend(range(len(curves), len(curves) + width))
+        entry[2].extend([bone] * width)
+        entry[3].extend(range(width))
+
     for j, bone in enumerate(names):
-        i = idx[j]
-        parts = [] if skel.connected[i] else [("location", "location", pose.location[:, i])]
-        parts += [("rotation", _ROTATION_PROP[modes[j]][0], rot_values[j]),
-                  ("scale", "scale", pose.scale[:, i])]
-        for channel, prop, values in parts:
-            if unchanged(bone, i, channel):
-                continue
-            path = _bone_path(bone, prop)
-            curves += [(path, k, bone) for k in range(values.shape[1])]
-            blocks.append(values)
-    values = np.ascontiguousarray(np.concatenate(blocks, axis=1).T, dtype=np.float32)  # (C, F)
+        i = int(idx[j])
+        if not skel.connected[i] and not skip["location"][i]:
+            take(pose.location, i, 3)
+            curves += [(_bone_path(bone, "location"), k, bone) for k in range(3)]
+        rots, pos = rot_values[j]
+        if not skip["rotation"][i]:
+            width = rots.base.shape[2]
+            entry = placed.setdefault(id(rots), (rots, [], [], []))
+            entry[1].extend(range(len(curves), len(curves) + width))
+            entry[2].extend([pos] * width)
+            entry[3].extend(range(width))
+            take(rots.base, int(rots.cols[pos]), width)
+            prop = _ROTATION_PROP[modes[j]][0]
+            curves += [(_bone_path(bone, prop), k, bone) for k in range(width)]
+        if not skip["scale"][i]:
+            take(pose.scale, i, 3)
+            curves += [(_bone_path(bone, "scale"), k, bone) for k in range(3)]
+    # Every curve's keys, (C, F, 2) float32: frame and value.
+    co = np.empty((len(curves), n, 2), dtype=np.float32)
+    co[:, :, 0] = frames
+    for array, rows, cols, ks in parts.values():
+        co[rows, :, 1] = array[:, cols, ks].T
+    for rots, rows, pos, ks in placed.values():   # the converted runs of frames over the source's keys
+        rows, pos, ks = np.array(rows, dtype=int), np.array(pos, dtype=int), np.array(ks, dtype=int)
+        for a, b, conv, which in rots.patches:
+            if which is None:
+                co[rows, a:b, 1] = conv[:, pos, ks].T
+            else:
+                hit = which[pos]
+                at = (np.cumsum(which) - 1)[pos[hit]]   # positions among the converted bones
+                co[rows[hit], a:b, 1] = conv[:, at, ks[hit]].T
 
     action = bpy.data.actions.new(name)
     writer = compat.FCurveWriter(action, obj)
-    co = np.empty((n, 2), dtype=np.float32)
-    co[:, 0] = frames
-    flat = co.reshape(-1)
     interp = np.full(n, _linear_enum(), dtype=_ENUM_DTYPE)
     new = writer.new
     # Like Blender's own KeyframesCo, skip fcurve.update() (sorting, handles) when the keys already are
     # in order with no duplicate frames and linear: it is a third of the writing time.
     needs_update = not bool(np.all(np.diff(frames) > 0))
-    for (path, k, group), v in zip(curves, values, strict=True):
+    for (path, k, group), keys in zip(curves, co, strict=True):
         fc = new(path, k, group)
         points = fc.keyframe_points
         points.add(n)
-        co[:, 1] = v
-        points.foreach_set("co", flat)
+        points.foreach_set("co", keys.reshape(-1))
         points.foreach_set("interpolation", interp)
         if types is not None:
             points.foreach_set("type", types)

@@ -125,6 +125,11 @@ def _assign(obj: bpy.types.Object, action: bpy.types.Action | None, slot_identif
     slot = None
     if compat.HAS_SLOTTED_ACTIONS and slot_identifier:
         slot = action.slots.get(slot_identifier)
+    ad = obj.animation_data
+    if (ad is not None and ad.action == action
+            and (not compat.HAS_SLOTTED_ACTIONS
+                 or (ad.action_slot is not None and (slot is None or ad.action_slot == slot)))):
+        return   # shown already: assigning it again would only make Blender evaluate it again
     compat.assign_action(obj, action, slot)
 
 
@@ -586,9 +591,14 @@ def _write_result(arm: bpy.types.Object, name: str, pose: PoseChannels, tm: Timi
     """
     from .action_io import write_action
 
-    types = _key_types(np.asarray(pose.frames, float), tm, syn)
-    return write_action(arm, name, pose, assign=True, key_types=types, unkeyed=analysis.data.missing,
-                        source=analysis.data.pose, source_values=analysis.data.sampled)
+    frames = np.asarray(pose.frames, float)
+    types = _key_types(frames, tm, syn)
+    # The frames _compose changed: the synthesised window's and the key poses'.
+    changed = np.concatenate([np.searchsorted(frames, syn.frames - 1e-6),
+                              [int(np.argmin(np.abs(frames - f))) for f in syn.key_frames.values()]])
+    return write_action(arm, name, pose, assign=True, key_types=types, skel=analysis.model.skeleton,
+                        unkeyed=analysis.data.missing, source=analysis.data.pose,
+                        source_values=analysis.data.sampled, changed=changed.astype(int))
 
 
 def _resolve_threats(scene: bpy.types.Scene, armature: bpy.types.Object | None,

@@ -79,8 +79,9 @@ def role_map_for(obj: bpy.types.Object, auto: bool = True, skel: Skeleton | None
         if role_map is None:
             if not auto:
                 raise RigError(f"armature {obj.name!r} is not mapped yet: run Map Rig")
-            role_map = auto_map(skel)
-        check_map(skel, role_map)
+            role_map = auto_map(skel)   # checked (check_map) as it is made
+        else:
+            check_map(skel, role_map)
     except MappingError as exc:
         raise RigError(f"armature {obj.name!r}: {exc}") from None
     return role_map

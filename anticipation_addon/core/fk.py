@@ -14,15 +14,18 @@ follow from the joint rotations.  Here the hierarchy is the armature's own, and 
 
 All functions work on ``F`` frames at once.  Every bone's ``offset @ basis`` for every frame comes from
 one small matrix product per bone (the quaternion-to-matrix map is quadratic, so it is linear in the
-products of the quaternion's components); the only Python loop is over the depth levels of the
-hierarchy (a level's bones are batched), plus one step per bone that needs Blender's special
+products of the quaternion's components); the only Python loops are over blocks of frames (a long
+clip is chained :data:`_BLOCK` frames at a time, in small reused work arrays) and the depth levels of
+the hierarchy (a level's bones are batched), plus one step per bone that needs Blender's special
 inheritance rules.  An ``inherit_scale`` mode this module does not know raises NotImplementedError
-naming the bone.  Per-skeleton constants are cached: a :class:`Skeleton` is rest data, not edited in
-place.  Matrices are float64 ``(F, B, 4, 4)``, the 3x3 part's columns being the bone's X, Y, Z axes.
+naming the bone.  Per-skeleton constants are cached, by the skeleton's contents (a skeleton read
+again from the same armature shares them): a :class:`Skeleton` is rest data, not edited in place.
+Matrices are float64 ``(F, B, 4, 4)``, the 3x3 part's columns being the bone's X, Y, Z axes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 from collections.abc import Sequence
 
@@ -302,7 +305,6 @@ class _Plan:
 
     def __init__(self, skel: Skeleton) -> None:
         _check_modes(skel)
-        self.rest = skel.rest
         self.parents = np.asarray(skel.parents)
         self.offs = offset_matrices(skel)
         self.simple = _is_simple(skel)
@@ -342,76 +344,141 @@ class _Plan:
         lin[:, 13, :3, 3] = offs[:, :3, 3]
         lin[:, 13, 3, 3] = 1.0
         self.linear = lin.reshape(n, 14, 16)
-        self._buffers: tuple[int, np.ndarray, np.ndarray] | None = None
-
-    def buffers(self, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
-        """Scratch arrays (features (B, 14, F), chained (B, F, 4, 4)) reused between calls."""
-        if self._buffers is None or self._buffers[0] != n_frames:
-            n = len(self.parents)
-            self._buffers = (n_frames, np.empty((n, 14, n_frames)), np.empty((n, n_frames, 4, 4)))
-        return self._buffers[1:]
 
 
-_PLANS: dict[int, tuple[weakref.ref, _Plan]] = {}
+#: Frames per block of forward kinematics: a long clip is chained a block at a time, so the work
+#: arrays stay small (in cache, and reused instead of freshly mapped memory for every clip).
+_BLOCK = 128
+#: The work arrays of the last few block shapes (bones, frames), see :func:`_scratch`.
+_SCRATCH: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_SCRATCH_MAX = 3
+
+
+def _scratch(n_bones: int, n_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Work arrays for a block of ``n_frames`` of ``n_bones``, reused between blocks and calls: rotations
+    (4, B, F), features (14, B, F), and matrices (B, F, 4, 4), each of exactly that size (a view of a
+    larger array would change BLAS's rounding)."""
+    key = (n_bones, n_frames)
+    hit = _SCRATCH.pop(key, None)
+    if hit is None:
+        while len(_SCRATCH) >= _SCRATCH_MAX:
+            _SCRATCH.pop(next(iter(_SCRATCH)))
+        hit = (np.empty((4, n_bones, n_frames)), np.empty((14, n_bones, n_frames)),
+               np.empty((n_bones, n_frames, 4, 4)))
+    _SCRATCH[key] = hit   # the most recently used last
+    return hit
+
+
+_PLANS: dict[int, tuple[weakref.ref, np.ndarray, _Plan]] = {}   # id(skel) -> (skel, its rest, plan)
+#: Plans by skeleton contents (:func:`_contents`): a skeleton read again from the same armature (every
+#: analysis reads its own) is another object with the same plan.
+_PLANS_BY_CONTENTS: dict[tuple, _Plan] = {}
+_PLANS_BY_CONTENTS_MAX = 4
+
+
+def _contents(skel: Skeleton) -> tuple:
+    """Every field of ``skel``, arrays byte for byte: equal for equal skeletons only."""
+    out = []
+    for f in dataclasses.fields(skel):
+        v = getattr(skel, f.name)
+        if isinstance(v, np.ndarray):
+            out.append((v.dtype.str, v.shape, v.tobytes()))
+        else:
+            out.append(tuple(v) if isinstance(v, list) else v)
+    return tuple(out)
 
 
 def _plan(skel: Skeleton) -> _Plan:
     """The cached :class:`_Plan` of ``skel`` (skeletons are rest data: not edited in place)."""
     key = id(skel)
     hit = _PLANS.get(key)
-    if hit is not None and hit[0]() is skel and hit[1].rest is skel.rest:
-        return hit[1]
-    plan = _Plan(skel)
-    _PLANS[key] = (weakref.ref(skel, lambda _ref, k=key: _PLANS.pop(k, None)), plan)
+    if hit is not None and hit[0]() is skel and hit[1] is skel.rest:
+        return hit[2]
+    contents = _contents(skel)
+    plan = _PLANS_BY_CONTENTS.get(contents)
+    if plan is None:
+        plan = _Plan(skel)
+        while len(_PLANS_BY_CONTENTS) >= _PLANS_BY_CONTENTS_MAX:
+            _PLANS_BY_CONTENTS.pop(next(iter(_PLANS_BY_CONTENTS)))
+        _PLANS_BY_CONTENTS[contents] = plan
+    _PLANS[key] = (weakref.ref(skel, lambda _ref, k=key: _PLANS.pop(k, None)), skel.rest, plan)
     return plan
 
 
-def _local_matrices(plan: _Plan, pose: PoseChannels) -> np.ndarray:
-    """(B, F, 4, 4) in the plan's level order: ``offset @ basis`` of every bone on every frame."""
-    q = np.ascontiguousarray(np.asarray(pose.rotation, float)[:, plan.order].transpose(1, 2, 0))  # (B,4,F)
-    n_bones, n_frames = q.shape[0], q.shape[2]
-    feats, _ = plan.buffers(n_frames)
-    norm2 = np.einsum("bif,bif->bf", q, q)
+def _local_matrices(plan: _Plan, rotation: np.ndarray, location: np.ndarray, scale: np.ndarray | None,
+                    q: np.ndarray, feats: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """``local`` (B, F, 4, 4) filled, in the plan's level order: ``offset @ basis`` of every bone on the
+    frames of ``rotation`` (F, B, 4), ``location`` (F, B, 3) and ``scale`` (F, B, 3, or None when all
+    ones); ``q`` (4, B, F) and ``feats`` (14, B, F) are work arrays (:func:`_scratch`), component-major so
+    that each product is one contiguous run."""
+    np.take(rotation.transpose(2, 1, 0), plan.order, axis=1, out=q, mode="clip")
+    n_bones, n_frames = q.shape[1], q.shape[2]
+    if n_frames == 1:   # one frame: summed as numpy sums a contiguous (B, 4) (same rounding as before)
+        norm2 = np.einsum("bi,bi->b", *[np.ascontiguousarray(q[:, :, 0].T)] * 2)[:, None]
+    else:
+        norm2 = np.einsum("ibf,ibf->bf", q, q)
     zero = norm2 == 0.0
     if np.any(zero):  # Blender turns a zero quaternion into (0, 1, 0, 0)
-        q.transpose(0, 2, 1)[zero] = (0.0, 1.0, 0.0, 0.0)
+        q.transpose(1, 2, 0)[zero] = (0.0, 1.0, 0.0, 0.0)
         norm2[zero] = 1.0
     for m, (k, l) in enumerate(_PAIRS):
-        np.multiply(q[:, k], q[:, l], out=feats[:, m])
-    feats[:, :10] *= (1.0 / norm2)[:, None, :]
-    feats[:, 10:13] = np.asarray(pose.location, float)[:, plan.order].transpose(1, 2, 0)
-    feats[plan.connected, 10:13] = 0.0
-    feats[:, 13] = 1.0
-    local = np.matmul(feats.transpose(0, 2, 1), plan.linear).reshape(n_bones, n_frames, 4, 4)
-    scale = np.asarray(pose.scale, float)
-    if np.any(scale != 1.0):
+        np.multiply(q[k], q[l], out=feats[m])
+    feats[:10] *= 1.0 / norm2
+    np.take(location.transpose(2, 1, 0), plan.order, axis=1, out=feats[10:13], mode="clip")
+    feats[10:13, plan.connected] = 0.0
+    feats[13] = 1.0
+    lhs = feats.transpose(1, 2, 0)   # (B, F, 14): each bone's features frame by frame, column-major
+    if n_frames == 1:   # one frame: numpy's vector path, as for a row-major (1, 14) matrix (same rounding)
+        lhs = np.ascontiguousarray(lhs)
+    np.matmul(lhs, plan.linear, out=local.reshape(n_bones, n_frames, 16))
+    if scale is not None:
         local[..., :3, :3] *= scale[:, plan.order].transpose(1, 0, 2)[:, :, None, :]
     return local
 
 
 def _forward(skel: Skeleton, pose: PoseChannels, base: np.ndarray | None) -> np.ndarray:
-    """(F, B, 4, 4) pose matrices, premultiplied by ``base`` (4, 4) when given (all bones simple)."""
+    """(F, B, 4, 4) pose matrices, premultiplied by ``base`` (4, 4) when given (all bones simple).
+
+    Chained a block of :data:`_BLOCK` frames at a time in bone-major work arrays (:func:`_scratch`),
+    each block then put in bone order into the result."""
     _check_pose(skel, pose)
     plan = _plan(skel)
-    local = _local_matrices(plan, pose)
-    out = plan.buffers(len(pose.frames))[1]  # bone-major, level order, while chaining
+    rotation = np.asarray(pose.rotation, float)
+    location = np.asarray(pose.location, float)
+    scale = np.asarray(pose.scale, float)
+    scaled = bool(np.any(scale != 1.0))
+    n_frames, n_bones = rotation.shape[:2]
+    result = np.empty((n_frames, n_bones, 4, 4))
+    if n_frames == 0:
+        return result
     basis = None
-    for level, (start, stop, parents, general) in enumerate(plan.levels):
-        if stop > start:
-            if level == 0:
-                if base is None:
-                    out[start:stop] = local[start:stop]
+    # Blocks of one size (the last one ends on the last frame, overlapping the one before): every
+    # frame's matrices come out the same whatever the block (a block of a single frame would not: BLAS
+    # takes its matrix-vector path for it, and rounds differently).
+    n_blocks = -(-n_frames // _BLOCK)
+    size = -(-n_frames // n_blocks)
+    q, feats, out = _scratch(n_bones, size)
+    for f0 in (min(k * size, n_frames - size) for k in range(n_blocks)):
+        f1 = f0 + size
+        # Each bone's local matrix, then (level by level, in place) its parent's chained one times it.
+        _local_matrices(plan, rotation[f0:f1], location[f0:f1], scale[f0:f1] if scaled else None, q, feats,
+                        out)
+        for level, (start, stop, parents, general) in enumerate(plan.levels):
+            if stop > start:
+                if level == 0:
+                    if base is not None:
+                        np.matmul(base, out[start:stop], out=out[start:stop])
                 else:
-                    np.matmul(base, local[start:stop], out=out[start:stop])
-            else:
-                np.matmul(out[parents], local[start:stop], out=out[start:stop])
-        for i in general:
-            if basis is None:
-                basis = basis_matrices(skel, pose)
-            p = int(plan.parents[i])
-            parent = None if p < 0 else out[plan.slot[p]]
-            out[plan.slot[i]] = _apply_parent(*_parent_transform(skel, i, parent, plan.offs[i]), basis[:, i])
-    return out.transpose(1, 0, 2, 3)[:, plan.slot]
+                    np.matmul(out[parents], out[start:stop], out=out[start:stop])
+            for i in general:
+                if basis is None:
+                    basis = basis_matrices(skel, pose)
+                p = int(plan.parents[i])
+                parent = None if p < 0 else out[plan.slot[p]]
+                out[plan.slot[i]] = _apply_parent(*_parent_transform(skel, i, parent, plan.offs[i]),
+                                                  basis[f0:f1, i])
+        np.take(out.transpose(1, 0, 2, 3), plan.slot, axis=1, out=result[f0:f1], mode="clip")
+    return result
 
 
 def pose_matrices(skel: Skeleton, pose: PoseChannels) -> np.ndarray:
@@ -453,7 +520,8 @@ def heads_tails(mats: np.ndarray, skel: Skeleton) -> tuple[np.ndarray, np.ndarra
 def _decompose(basis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Blender's ``mat4_to_loc_rot_size`` on (..., 4, 4): location, unit quaternion, scale."""
     m3 = basis[..., :3, :3]
-    scale = np.linalg.norm(m3, axis=-2)
+    x, y, z = m3[..., 0, :], m3[..., 1, :], m3[..., 2, :]
+    scale = np.sqrt(x * x + y * y + z * z)   # the columns' lengths (np.linalg.norm's sum, in its order)
     neg = det3(m3) < 0.0
     scale = np.where(neg[..., None], -scale, scale)
     rot = m3 / np.where(scale == 0.0, 1.0, scale)[..., None, :]
@@ -480,15 +548,15 @@ def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequen
     frames = np.asarray(frames, dtype=float)
     if frames.shape != (mats.shape[0],):
         raise ValueError(f"{len(frames)} frames given for {mats.shape[0]} frames of matrices")
-    _check_modes(skel)
-    parents = np.asarray(skel.parents)
-    offs = offset_matrices(skel)
-    simple = _is_simple(skel)
+    plan = _plan(skel)   # checks the inheritance modes
+    parents, offs, simple = plan.parents, plan.offs, plan.simple
     wanted = np.ones(n_bones, bool)
     if bones is not None:
         wanted[:] = False
         wanted[np.asarray(bones, int)] = True
-    basis = np.broadcast_to(np.eye(4), mats.shape).copy()
+    converted = np.flatnonzero(wanted)
+    column = np.cumsum(wanted) - 1                  # bone -> its column among the converted ones
+    basis = np.empty((len(frames), len(converted), 4, 4))
     idx = np.flatnonzero(simple & wanted)
     if len(idx):
         rel = offs[idx][None]
@@ -498,7 +566,7 @@ def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequen
         par_mats[:, has_parent] = mats[:, parents[child]]
         # A closed-form inverse rather than solve/inv: numpy's batched LAPACK calls on many 4x4 systems
         # go through a threaded OpenBLAS and cost milliseconds each.
-        basis[:, idx] = affine_inverse(par_mats @ rel) @ mats[:, idx]
+        basis[:, column[idx]] = affine_inverse(par_mats @ rel) @ mats[:, idx]
     for i in np.flatnonzero(~simple & wanted):
         p = int(parents[i])
         rotscale, loc_mat, post_scale = _parent_transform(skel, i, None if p < 0 else mats[:, p], offs[i])
@@ -507,8 +575,13 @@ def channels_from_pose_matrices(skel: Skeleton, mats: np.ndarray, frames: Sequen
         b = affine_inverse(np.broadcast_to(rotscale, m.shape)) @ m
         lm = np.broadcast_to(loc_mat, m.shape)
         b[:, :3, 3] = (inverse3(lm[:, :3, :3]) @ (m[:, :3, 3] - lm[:, :3, 3])[..., None])[..., 0]
-        basis[:, i] = b
-    loc, rot, scale = _decompose(basis)
+        basis[:, column[i]] = b
+    if len(converted) == n_bones:
+        loc, rot, scale = _decompose(basis)
+    else:   # the others keep identity channels (what an identity basis decomposes into, exactly)
+        out = PoseChannels.rest_pose(n_bones, frames)
+        loc, rot, scale = out.location, out.rotation, out.scale
+        loc[:, converted], rot[:, converted], scale[:, converted] = _decompose(basis)
     loc[:, np.asarray(skel.connected, bool)] = 0.0
     return PoseChannels(frames, loc, rot, scale)
 

@@ -56,6 +56,7 @@ Steps of :func:`auto_map`:
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import re
 
@@ -441,14 +442,46 @@ def _limb_side(t: _Tree, bones_a: list[int], bones_b: list[int], left_dir: np.nd
     return bool(xconv) if xconv is not None else True
 
 
+#: :func:`auto_map`'s recent results, by :func:`_skeleton_key`: a bake checks the rig's map before it
+#: reads the clip and again while reading it, and a re-bake maps the same armature again.
+_AUTO_MAPS: dict[tuple, RoleMap] = {}
+_AUTO_MAPS_MAX = 8
+
+
+def _skeleton_key(skel: Skeleton) -> tuple:
+    """Everything of ``skel`` (every field, arrays byte for byte): equal keys, equal skeletons."""
+    out = []
+    for f in dataclasses.fields(skel):
+        v = getattr(skel, f.name)
+        if isinstance(v, np.ndarray):
+            out.append((v.dtype.str, v.shape, v.tobytes()))
+        else:
+            out.append(tuple(v) if isinstance(v, list) else v)
+    return tuple(out)
+
+
 def auto_map(skel: Skeleton) -> RoleMap:
     """Map a humanoid armature's bones onto the paper's roles (Section III-B, Fig. 3), no user input.
 
     Returns the role map: role -> [own bone, extra bones up to the next role].  Optional roles the rig
     lacks (waist, neck, clavicles, toes) are absent.  Raises :class:`MappingError` naming the required
     roles it cannot find (a non-humanoid armature, a quadruped, a single chain).  The method, and how
-    left and right are told apart when names and geometry disagree, is in the module docstring.
+    left and right are told apart when names and geometry disagree, is in the module docstring.  The
+    result depends on the skeleton alone: a skeleton equal in every field to a recent one gets (a copy
+    of) the map found for it.
     """
+    key = _skeleton_key(skel)
+    hit = _AUTO_MAPS.get(key)
+    if hit is None:
+        hit = _auto_map(skel)
+        while len(_AUTO_MAPS) >= _AUTO_MAPS_MAX:
+            _AUTO_MAPS.pop(next(iter(_AUTO_MAPS)))
+        _AUTO_MAPS[key] = hit
+    return {role: list(bones) for role, bones in hit.items()}
+
+
+def _auto_map(skel: Skeleton) -> RoleMap:
+    """:func:`auto_map` computed."""
     if len(skel) == 0:
         raise MappingError("the armature has no bones", list(REQUIRED))
     t = _Tree(skel)

@@ -161,10 +161,14 @@ def metres_per_unit(skel: Skeleton, role_map: RoleMap, character_height: float =
     """Metres per Blender unit so that the rig's :func:`rest_height` is ``character_height`` metres."""
     if not character_height > 0:
         raise ValueError(f"character height must be positive, not {character_height}")
-    h = rest_height(skel, role_map)
-    if not h > 0:
+    return _scale(rest_height(skel, role_map), character_height)
+
+
+def _scale(height_units: float, character_height: float) -> float:
+    """:func:`metres_per_unit` of a rig ``height_units`` tall (its :func:`rest_height`)."""
+    if not height_units > 0:
         raise ValueError("the rig has no height: its head is not above its feet")
-    return float(character_height) / h
+    return float(character_height) / height_units
 
 
 def standing_score(world: np.ndarray, skel: Skeleton, role_map: RoleMap) -> np.ndarray:
@@ -235,8 +239,10 @@ class RigModel:
         if not total_mass > 0:
             raise ValueError(f"total mass must be positive, not {total_mass}")
         body.segment_masses(total_mass, sex)  # validates sex
+        if not character_height > 0:
+            raise ValueError(f"character height must be positive, not {character_height}")
         m = _measure(skel, role_map)
-        mpu = metres_per_unit(skel, role_map, character_height)
+        mpu = _scale(m["height"], character_height)
         rest = rest_world(skel)
         pose = rest
         if float(standing_score(rest, skel, role_map)) < 0.7:
@@ -411,16 +417,14 @@ class RigModel:
                 **planted_kw) -> Support:
         """COM, floor, planted feet and support margins (metres) on every frame (Sections III-B, IV)."""
         w = self._world(world)
-        pts = self.points(w)
-        com = body.whole_body_com(pts, self.total_mass, self.sex)
         fp = foot_points(w, self.skeleton, self.feet)
         if ground is None:
             ground = ground_height(fp, fps, self.metres_per_unit)
         planted = planted_feet(fp, fps, self.metres_per_unit, ground, **planted_kw)
         tol = planted_kw.get("height_tol_m", HEIGHT_TOL_M)
         contact_height = 2.0 * tol / self.metres_per_unit
-        return Support(com=com, ground=float(ground), planted=planted, foot_points=fp,
-                       contact_height=contact_height, metres_per_unit=self.metres_per_unit)
+        return Support(ground=float(ground), planted=planted, foot_points=fp, contact_height=contact_height,
+                       metres_per_unit=self.metres_per_unit, _com_of=(self, w))
 
 
 @dataclass
@@ -428,7 +432,8 @@ class Support:
     """Balance quantities of a clip (Sections III-B, IV), from :meth:`RigModel.support`.
 
     Attributes:
-        com: (F, 3) whole-body centre of mass, Blender units.
+        com: (F, 3) whole-body centre of mass, Blender units (computed when first read, from the world
+            matrices the support was measured on: the bake never needs it).
         ground: floor height (world Z, Blender units).
         planted: side -> (F,) bool.
         foot_points: side -> (F, K, 3) world contact points.
@@ -439,13 +444,22 @@ class Support:
             in the polygon (a lifted heel).
     """
 
-    com: np.ndarray
     ground: float
     planted: dict[str, np.ndarray]
     foot_points: dict[str, np.ndarray]
     contact_height: float
     metres_per_unit: float
+    _com_of: tuple[RigModel, np.ndarray] | None = field(default=None, repr=False)  # (model, world)
+    _com: np.ndarray | None = field(default=None, repr=False)
     _margin: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def com(self) -> np.ndarray:
+        if self._com is None:
+            model, world = self._com_of
+            self._com = model.com(world)
+            self._com_of = None
+        return self._com
 
     @property
     def margin_m(self) -> np.ndarray:
