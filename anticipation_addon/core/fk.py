@@ -25,14 +25,13 @@ Matrices are float64 ``(F, B, 4, 4)``, the 3x3 part's columns being the bone's X
 
 from __future__ import annotations
 
-import dataclasses
 import weakref
 from collections.abc import Sequence
 
 import numpy as np
 
 from .rotations import matrices_to_quaternions, quaternions_to_matrices
-from .skeleton import PoseChannels, Skeleton
+from .skeleton import PoseChannels, Skeleton, contents_key
 from .vec import affine_inverse, det3, inverse3
 
 #: ``Bone.inherit_scale`` modes implemented (all of Blender's).
@@ -370,22 +369,10 @@ def _scratch(n_bones: int, n_frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 _PLANS: dict[int, tuple[weakref.ref, np.ndarray, _Plan]] = {}   # id(skel) -> (skel, its rest, plan)
-#: Plans by skeleton contents (:func:`_contents`): a skeleton read again from the same armature (every
-#: analysis reads its own) is another object with the same plan.
+#: Plans by skeleton contents (:func:`.skeleton.contents_key`): a skeleton read again from the same
+#: armature (every analysis reads its own) is another object with the same plan.
 _PLANS_BY_CONTENTS: dict[tuple, _Plan] = {}
 _PLANS_BY_CONTENTS_MAX = 4
-
-
-def _contents(skel: Skeleton) -> tuple:
-    """Every field of ``skel``, arrays byte for byte: equal for equal skeletons only."""
-    out = []
-    for f in dataclasses.fields(skel):
-        v = getattr(skel, f.name)
-        if isinstance(v, np.ndarray):
-            out.append((v.dtype.str, v.shape, v.tobytes()))
-        else:
-            out.append(tuple(v) if isinstance(v, list) else v)
-    return tuple(out)
 
 
 def _plan(skel: Skeleton) -> _Plan:
@@ -394,7 +381,7 @@ def _plan(skel: Skeleton) -> _Plan:
     hit = _PLANS.get(key)
     if hit is not None and hit[0]() is skel and hit[1] is skel.rest:
         return hit[2]
-    contents = _contents(skel)
+    contents = contents_key(skel)
     plan = _PLANS_BY_CONTENTS.get(contents)
     if plan is None:
         plan = _Plan(skel)

@@ -56,14 +56,13 @@ Steps of :func:`auto_map`:
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import re
 
 import numpy as np
 
 from .roles import REQUIRED, ROLE_PARENT, ROLES, RoleMap
-from .skeleton import Skeleton
+from .skeleton import Skeleton, contents_key
 
 #: Candidate extremities: branches at least this fraction of the longest branch.
 _LONG_BRANCH = 0.3
@@ -442,22 +441,10 @@ def _limb_side(t: _Tree, bones_a: list[int], bones_b: list[int], left_dir: np.nd
     return bool(xconv) if xconv is not None else True
 
 
-#: :func:`auto_map`'s recent results, by :func:`_skeleton_key`: a bake checks the rig's map before it
+#: :func:`auto_map`'s recent results, by :func:`.skeleton.contents_key`: a bake checks the rig's map before it
 #: reads the clip and again while reading it, and a re-bake maps the same armature again.
 _AUTO_MAPS: dict[tuple, RoleMap] = {}
 _AUTO_MAPS_MAX = 8
-
-
-def _skeleton_key(skel: Skeleton) -> tuple:
-    """Everything of ``skel`` (every field, arrays byte for byte): equal keys, equal skeletons."""
-    out = []
-    for f in dataclasses.fields(skel):
-        v = getattr(skel, f.name)
-        if isinstance(v, np.ndarray):
-            out.append((v.dtype.str, v.shape, v.tobytes()))
-        else:
-            out.append(tuple(v) if isinstance(v, list) else v)
-    return tuple(out)
 
 
 def auto_map(skel: Skeleton) -> RoleMap:
@@ -470,7 +457,7 @@ def auto_map(skel: Skeleton) -> RoleMap:
     result depends on the skeleton alone: a skeleton equal in every field to a recent one gets (a copy
     of) the map found for it.
     """
-    key = _skeleton_key(skel)
+    key = contents_key(skel)
     hit = _AUTO_MAPS.get(key)
     if hit is None:
         hit = _auto_map(skel)

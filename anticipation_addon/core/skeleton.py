@@ -7,6 +7,7 @@ frames, with rotations already converted to quaternions.  Forward kinematics liv
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -114,3 +115,16 @@ class PoseChannels:
 
     def copy(self) -> PoseChannels:
         return PoseChannels(self.frames.copy(), self.location.copy(), self.rotation.copy(), self.scale.copy())
+
+
+def contents_key(skel: Skeleton) -> tuple:
+    """Every field of ``skel``, arrays byte for byte: a hashable key, equal for equal skeletons only
+    (caches of what depends on a skeleton's rest data share it between skeletons read again)."""
+    out = []
+    for f in dataclasses.fields(skel):
+        v = getattr(skel, f.name)
+        if isinstance(v, np.ndarray):
+            out.append((v.dtype.str, v.shape, v.tobytes()))
+        else:
+            out.append(tuple(v) if isinstance(v, list) else v)
+    return tuple(out)
