@@ -59,9 +59,13 @@ SPIKE_DEG_S = 1500.0
 #: with 30 / fps: the first eased frame of a large, short blend moves that much).
 SEAM_DEG_30 = 2.0
 #: Smooth motion converges with the frame rate; a spike does not.  Peak angular speed of a bone at
-#: 120 fps <= this factor times its peak at 24 fps, plus SPEED_SLACK_DEG_S.
+#: 120 fps <= this factor times its peak at 24 fps, plus SPEED_SLACK_DEG_S ...
 FPS_SPEED_FACTOR = 1.5
 FPS_SPEED_SLACK_DEG_S = 100.0
+#: ... and <= this factor times its peak at 60 fps, plus the same: at 60 fps the motion is resolved
+#: (smooth motion gains at most 6% from 60 to 120 fps on these cases), a burst a few 120 fps frames wide
+#: is not (the Eyes right upper arm whipping round its shoulder at 1760 deg/s peaked at 1360 at 60 fps).
+FPS_SPEED_FACTOR_60 = 1.15
 
 
 @dataclass(frozen=True)
@@ -99,7 +103,7 @@ CASES: tuple[Case, ...] = (
 
 # ----------------------------------------------------------------------------------------------------
 # Known defects of the core: test -> {case id: reason}, each marked xfail(strict) so that a fix makes
-# the test pass and the mark must go.  None at present.
+# the test pass and the mark must go.
 
 
 def _known(**by_test: dict[str, str]) -> dict[str, dict[str, str]]:
@@ -357,6 +361,23 @@ def test_sustained_pose_is_keyed_and_held_through_the_impact(runs, case, fps):
                                    f"{err[worst]:.4f} deg off the sustained pose")
 
 
+@pytest.mark.parametrize(("case", "fps"), grid("test_sustained_elbows_stay_within_table_i"))
+def test_sustained_elbows_stay_within_table_i(runs, case, fps):
+    """Table I: the elbow flexes at most 150 deg in the sustained pose.  Block moves a wrist the rules
+    would put nearer its shoulder than that allows out along its line (a threat from the side at the
+    Eyes frame held the left wrist 12 cm from the shoulder, the elbow flexed 160 deg)."""
+    run = runs(case, fps)
+    model = run.clip.model
+    world = world_matrices(model.skeleton, run.poses.sustained.pose)[0]
+    for side in "lr":
+        p = {r: world[model.skeleton.index(model.role_map[f"{r}_{side}"][0]), :3, 3]
+             for r in ("shoulder", "elbow", "wrist")}
+        upper, fore = p["shoulder"] - p["elbow"], p["wrist"] - p["elbow"]
+        cos = np.dot(upper, fore) / (np.linalg.norm(upper) * np.linalg.norm(fore))
+        inner = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        assert 180.0 - inner <= 150.0 + 0.01, f"elbow_{side} flexed {180.0 - inner:.1f} deg (Table I: 150)"
+
+
 @pytest.mark.parametrize(("case", "fps"), grid("test_return_frame_is_the_original_mocap"))
 def test_return_frame_is_the_original_mocap(runs, case, fps):
     run = runs(case, fps)
@@ -557,16 +578,36 @@ def test_same_threat_at_24_and_120_fps_gives_the_same_motion_in_seconds(runs, ca
 @pytest.mark.parametrize("case", params(
     "test_peak_joint_speeds_converge_with_the_frame_rate", [((c,), c.id) for c in CASES]))
 def test_peak_joint_speeds_converge_with_the_frame_rate(runs, case):
-    """The same threat at 24 and 120 fps: each bone's peak angular speed (deg/s) agrees (no spike)."""
-    lo, hi = runs(case, 24), runs(case, 120)
+    """The same threat at 24, 60 and 120 fps: each bone's peak angular speed (deg/s) agrees (no spike)."""
+    hi = runs(case, 120)
     names, idx = mapped_bones(hi.clip.model)
 
     def peak(run: Run) -> np.ndarray:
         s0, s1 = run.sel[0] - 1, run.sel[-1] + 1
         return _steps(run.full_rotation[s0:s1 + 1], idx).max(axis=0) * run.fps
 
-    slow, fast = peak(lo), peak(hi)
-    excess = fast - (FPS_SPEED_FACTOR * slow + FPS_SPEED_SLACK_DEG_S)
-    j = int(np.argmax(excess))
-    assert excess[j] <= 0, (f"{names[j]} peaks at {fast[j]:.0f} deg/s at 120 fps but {slow[j]:.0f} deg/s at "
-                            f"24 fps")
+    fast = peak(hi)
+    for fps, factor in ((24, FPS_SPEED_FACTOR), (60, FPS_SPEED_FACTOR_60)):
+        slow = peak(runs(case, fps))
+        excess = fast - (factor * slow + FPS_SPEED_SLACK_DEG_S)
+        j = int(np.argmax(excess))
+        assert excess[j] <= 0, (f"{names[j]} peaks at {fast[j]:.0f} deg/s at 120 fps but {slow[j]:.0f} deg/s "
+                                f"at {fps} fps")
+
+
+def test_unit_columns_is_the_nearest_rotation():
+    """Bone matrices read from Blender (float32: columns orthogonal to ~1e-7) are made rotations by their
+    polar factor, the SVD's (Newton-Schulz steps, not the SVD, for the nearly orthogonal ones)."""
+    from scipy.spatial.transform import Rotation
+
+    from anticipation_addon.core.pose import nearest_rotations
+    from anticipation_addon.core.synthesis import _unit_columns
+
+    rng = np.random.default_rng(7)
+    rot = Rotation.random(300, random_state=7).as_matrix().reshape(100, 3, 3, 3)
+    for noise, scale in ((0.0, 1.0), (4e-7, 1.0), (1e-5, 2.5), (1e-2, 1.0)):
+        m = scale * rot + noise * rng.normal(size=rot.shape)
+        got = _unit_columns(m)
+        np.testing.assert_allclose(got, nearest_rotations(m.reshape(-1, 3, 3)).reshape(m.shape), atol=1e-12)
+        eye = np.broadcast_to(np.eye(3), m.shape)
+        np.testing.assert_allclose(np.swapaxes(got, -1, -2) @ got, eye, atol=1e-12)

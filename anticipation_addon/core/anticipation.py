@@ -374,6 +374,7 @@ def block_fn(rig: PointRig, model: RigModel, setup: ThreatSetup, c: Controls, k:
              active: dict[str, bool] | None = None):
     """Block (Section III-C-4) as a callable on the points after the other rules (see PointRig.evaluate)."""
     mpu = model.metres_per_unit
+    min_reach = {s: rules.elbow_min_reach(*rig.arm_lengths[s]) for s in SIDES}
 
     def place(pts: np.ndarray):
         shoulders = {s: pts[:, rig.role_point(f"shoulder_{s}")] for s in SIDES}
@@ -384,7 +385,7 @@ def block_fn(rig: PointRig, model: RigModel, setup: ThreatSetup, c: Controls, k:
         guard = _guard_point(rig, pts, setup.region)
         bt = rules.block(reach, swivel, setup.collision, setup.travel, setup.radius, shoulders, lengths,
                          setup.left, mpu, from_behind=setup.from_behind, head=head, active=active,
-                         guard=guard)
+                         guard=guard, min_reach=min_reach)
         place.active = bt.active
         targets = {s: bt.wrist[s] for s in SIDES if bt.active[s]}
         return targets, bt.swivel

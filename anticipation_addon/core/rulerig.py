@@ -218,6 +218,7 @@ class RuleRig:
         self.torso_groups = np.array([self.group_of_bone[b] for b in torso_bones], int)
         self.reach = np.array([0.999 * sum(rig.leg_lengths[s]) for s in SIDES])
         self.arm_lengths2 = np.array([float(sum(rig.arm_lengths[s])) for s in SIDES])
+        self.min_reach2 = np.array([rules.elbow_min_reach(*rig.arm_lengths[s]) for s in SIDES])
         self.shoulder_cols = np.array([self.col["shoulder_l"], self.col["shoulder_r"]])
         self._chain_cache: dict[tuple[str, ...], dict[str, np.ndarray]] = {}
 
@@ -337,7 +338,7 @@ class RuleRig:
         act = None if self.active is None else (self.active["l"], self.active["r"])
         tg, swivels, ok = rules.block_arrays(self.line, x[:, 6:8].T, x[:, 8:10].T, sh, self.arm_lengths2,
                                              guard=self._guard(p), head=p["head"], active=act,
-                                             from_behind=setup.from_behind)
+                                             from_behind=setup.from_behind, min_reach=self.min_reach2)
         if self.active is None:
             self.active = {"l": ok[0], "r": ok[1]}
             arms = tuple(s for s in SIDES if self.active[s])

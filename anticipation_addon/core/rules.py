@@ -250,6 +250,13 @@ class BlockLine:
     metres_per_unit: float
 
 
+def elbow_min_reach(upper: float, lower: float) -> float:
+    """The closest a wrist comes to its shoulder with the elbow at Table I's flexion limit (150 deg): the
+    third side of the arm's triangle, whose angle at the elbow is then 180 - 150 = 30 deg."""
+    inner = np.radians(180.0 - TABLE_I["elbow"][1])
+    return float(np.sqrt(max(upper * upper + lower * lower - 2.0 * upper * lower * np.cos(inner), 0.0)))
+
+
 def block_line(collision: np.ndarray, travel: np.ndarray, radius: float, left: np.ndarray,
                metres_per_unit: float) -> BlockLine:
     """The approach line through ``collision`` along ``travel`` and the wrists' lines beside it."""
@@ -271,7 +278,7 @@ def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision
           arm_lengths: dict[str, float], left: np.ndarray, metres_per_unit: float,
           from_behind: bool = False, head: np.ndarray | None = None,
           active: dict[str, bool] | None = None, guard: np.ndarray | None = None,
-          line: BlockLine | None = None) -> BlockTargets:
+          line: BlockLine | None = None, min_reach: dict[str, float] | None = None) -> BlockTargets:
     """Block (Section III-C-4): hands on the threat's approach line, between the threat and the body.
 
     The approach line runs through the collision point along the threat's travel.  The wrists sit
@@ -298,19 +305,20 @@ def block(reach: dict[str, np.ndarray], swivel: dict[str, np.ndarray], collision
     sw = np.stack([np.broadcast_to(np.asarray(swivel[s], float), (k,)) for s in ("l", "r")])
     lengths = np.array([arm_lengths["l"], arm_lengths["r"]])
     act = None if active is None else (active["l"], active["r"])
+    mr = None if min_reach is None else np.array([min_reach["l"], min_reach["r"]], float)
     tg, swivels, ok = block_arrays(line, c_reach, sw, sh, lengths, guard=guard, head=head, active=act,
-                                   from_behind=from_behind)
+                                   from_behind=from_behind, min_reach=mr)
     return BlockTargets(wrist={"l": tg[0], "r": tg[1]}, swivel={"l": swivels[0], "r": swivels[1]},
                         active={"l": ok[0], "r": ok[1]})
 
 
 def block_arrays(line: BlockLine, reach: np.ndarray, swivel: np.ndarray, shoulders: np.ndarray,
                  arm_lengths: np.ndarray, guard: np.ndarray | None = None, head: np.ndarray | None = None,
-                 active: tuple[bool, bool] | None = None, from_behind: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool]]:
+                 active: tuple[bool, bool] | None = None, from_behind: bool = False,
+                 min_reach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool]]:
     """:func:`block` on arrays, both arms at once: reach and swivel (2, K), shoulders (2, K, 3), arm
-    lengths (2,), in the order left, right.  Returns the wrist targets (2, K, 3), the swivels (2, K) and
-    whether each arm blocks."""
+    lengths (2,) and ``min_reach`` (2,) (:func:`elbow_min_reach`), in the order left, right.  Returns the
+    wrist targets (2, K, 3), the swivels (2, K) and whether each arm blocks."""
     u, mpu = line.u, line.metres_per_unit
     k = shoulders.shape[1]
     swivels = SWIVEL_OUT * np.minimum(np.maximum(swivel, 0.0), 1.0)
@@ -340,6 +348,13 @@ def block_arrays(line: BlockLine, reach: np.ndarray, swivel: np.ndarray, shoulde
     near_k = np.minimum(near_k, np.maximum(far, lowest))
     far = np.maximum(far, near_k)
     dist = near_k + c_reach * (far - near_k)
+    if min_reach is not None:
+        # Within min_reach of the shoulder the elbow would fold past Table I's 150 deg: such a wrist
+        # moves out along its line to where the arm can hold it (toward the threat, still in front).
+        disc = bc + np.asarray(min_reach, float)[:, None] ** 2
+        root = np.sqrt(np.maximum(disc, 0.0))
+        inside = (disc > 0.0) & (dist > -b - root) & (dist < -b + root)
+        dist = np.where(inside, -b + root, dist)
     return line.lines[:, None, :] + dist[..., None] * u, swivels, active
 
 

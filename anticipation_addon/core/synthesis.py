@@ -27,9 +27,11 @@ Then, on every frame of the window:
   arm's own, turned onto the straight path's shoulder-wrist axis (:func:`chain_pole`), so it is
   interpolated between the keys' and meets each key exactly; where the path passes close to the
   shoulder, the elbow leans toward the normal of the axis's sweep (:func:`_sweep_swivel`; the upper
-  arm turned 40-150 degrees in a frame there) and the forearm's twist about its own axis is evened
-  out over the segment (:func:`_even_forearm_twist`).  The knees follow the blended legs' swivel
-  likewise, and a leg near full stretch is eased (:func:`_soft_reach_drop`);
+  arm turned 40-150 degrees in a frame there), the hand is paced along its line by the arm's turn
+  rather than evenly in distance (:func:`_hand_pace`: evenly, the shoulder-wrist axis whips round at
+  the hand's speed over its distance from the shoulder as it goes by) and the forearm's twist about its
+  own axis is evened out over the segment (:func:`_even_forearm_twist`).  The knees follow the blended
+  legs' swivel likewise, and a leg near full stretch is eased (:func:`_soft_reach_drop`);
 * balance (Section V-A-2): ``COM_des`` is the keys' COMs blended as the poses are, kept inside the
   support polygon of the frame until the mocap first steps, and the pelvis is moved horizontally to put
   the COM there (``err_bal`` only), the legs being IK chains to the feet; all frames at once, by Newton
@@ -41,9 +43,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import solve_banded
 
 from .anticipation import AnticipationPoses, clamp_into_polygon, com_weights, foot_point_indices
-from .contact import polygon_margins, support_polygon
+from .contact import padded_margins, support_polygons
 from .fk import world_matrices
 from .pose import SIDES, PointRig, nearest_rotations
 from .rig import RigModel
@@ -56,7 +59,7 @@ from .rotations import (
 from .skeleton import PoseChannels
 from .threads import single_blas_thread
 from .timing import Timing, ease, startle_key
-from .vec import affine_inverse, cross3, unit
+from .vec import affine_inverse, cross3, det3, unit
 
 #: Balance keeps COM_des this far (m) inside the frame's support polygon (the key poses, already
 #: balanced with a larger margin, are left as they are).
@@ -114,13 +117,16 @@ def _unit_quaternions(q: np.ndarray) -> np.ndarray:
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Spherical interpolation of unit quaternions (..., 4) with weights broadcast over (...)."""
+    """Spherical interpolation of unit quaternions (..., 4) with weights broadcast over (...).
+
+    ``q0``, ``q1`` and ``w`` broadcast against each other (a single quaternion, or one per bone, is
+    normalised once, not once per frame)."""
     q0 = _unit_quaternions(q0)
     q1 = _unit_quaternions(q1)
-    dot = np.einsum("...i,...i->...", q0, q1)[..., None]
-    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.einsum("...i,...i->...", q0, q1)
+    flip = dot < 0              # the shorter way round: q1 negated (in its weight below)
     dot = np.abs(dot)
-    w = np.asarray(w, float)[..., None]
+    w = np.asarray(w, float)
     theta = np.arccos(np.minimum(dot, 1.0))
     s = np.sin(theta)
     small = s < 1e-6
@@ -130,7 +136,8 @@ def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     else:
         a = np.sin((1.0 - w) * theta) / s
         b = np.sin(w * theta) / s
-    return _unit_quaternions(a * q0 + b * q1)
+    b = np.where(flip, -b, b)
+    return _unit_quaternions(a[..., None] * q0 + b[..., None] * q1)
 
 
 def transport(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -148,7 +155,7 @@ def transport(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def chain_pole(root_b: np.ndarray, mid_b: np.ndarray, end_b: np.ndarray, root: np.ndarray,
-               target: np.ndarray, fallback: np.ndarray, upper: float) -> np.ndarray:
+               target: np.ndarray, fallback: np.ndarray, upper: float | np.ndarray) -> np.ndarray:
     """(K, 3) pole of a two-bone chain re-solved from ``root`` to ``target`` (Section V-A-1).
 
     The blended chain's mid joint (``mid_b``) off its root-end axis, turned by the shortest arc from
@@ -156,7 +163,7 @@ def chain_pole(root_b: np.ndarray, mid_b: np.ndarray, end_b: np.ndarray, root: n
     knee) turns with the displacement map and, on a key frame (where the blended chain is the key's and
     the target is the key's own), meets the key exactly.  A (nearly) straight blended chain has no
     swivel: ``fallback`` (unit directions) weighted by :data:`STRAIGHT_FRACTION` of the upper bone
-    ``upper`` takes over there.
+    ``upper`` (a length, or (K, 1) one per row) takes over there.
     """
     a = unit(end_b - root_b)
     b = unit(target - root)
@@ -244,8 +251,16 @@ def _sample(values: np.ndarray, at: np.ndarray, rotations: bool = False) -> np.n
     f = at - i0
     if rotations:
         return slerp(values[i0], values[i1], np.broadcast_to(f.reshape((-1,) + (1,) * (values.ndim - 2)),
-                                                             values.shape[:-1]))
+                                                             values[i0].shape[:-1]))
     return values[i0] + f.reshape((-1,) + (1,) * (values.ndim - 1)) * (values[i1] - values[i0])
+
+
+def _sample_rows(values: np.ndarray, at: np.ndarray, rows: np.ndarray, rotations: bool = False) -> np.ndarray:
+    """``values`` (W, ...) with the rows ``rows`` replaced by :func:`_sample` at ``at[rows]``."""
+    out = values.copy()
+    if len(rows):
+        out[rows] = _sample(values, at[rows], rotations)
+    return out
 
 
 def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarray], held: np.ndarray,
@@ -268,7 +283,7 @@ def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarra
         if not m.any():
             continue
         wm = w[m].reshape((-1,) + (1,) * (now.ndim - (2 if rotations else 1)))
-        h = held[m] if np.ndim(held) == now.ndim else np.broadcast_to(held, now[m].shape)
+        h = held[m] if np.ndim(held) == now.ndim else held        # (slerp broadcasts a single value)
         if sg.kind == "hold":
             out[m] = h
         elif sg.kind == "return":
@@ -278,10 +293,7 @@ def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarra
             da = disp.get(ends_of[i], ident)
             db = disp.get(ends_of[i + 1], ident)
             if rotations:
-                shape = now[m].shape
-                d = slerp(np.broadcast_to(da, shape), np.broadcast_to(db, shape),
-                          np.broadcast_to(wm, shape[:-1]))
-                out[m] = quaternion_multiply(warped[m], d)
+                out[m] = quaternion_multiply(warped[m], slerp(da, db, wm))      # one pair of keys per bone
             else:
                 out[m] = warped[m] + da + wm * (db - da)
     return out
@@ -298,17 +310,22 @@ def _foot_track(seg_idx: np.ndarray, w: np.ndarray, segs: list[Segment], ends_of
     of the window (points, or unit quaternions with ``rotations``: slerped, and displaced by right
     multiplication), ``keys`` each key's value and ``key_index`` the window index of each key's frame.
     """
-    def track(name: str, kind: str, m: np.ndarray) -> np.ndarray:
-        if kind == MOCAP:
-            return moc[m]
-        if kind == DISPLACED:
-            at = moc[key_index[name]]
-            if rotations:
-                return quaternion_multiply(moc[m], quaternion_multiply(quat_conj(at), keys[name]))
-            return moc[m] + (keys[name] - at)
-        return np.broadcast_to(keys[name], moc[m].shape)
+    tracks: dict[tuple[str, str], np.ndarray] = {}
 
-    out = np.empty_like(moc)
+    def track(name: str, kind: str) -> np.ndarray:      # (W, ...) a key's track on every frame
+        if kind == MOCAP:
+            return moc
+        if (name, kind) not in tracks:
+            if kind == DISPLACED:
+                at = moc[key_index[name]]
+                tracks[name, kind] = (quaternion_multiply(moc, quaternion_multiply(quat_conj(at), keys[name]))
+                                      if rotations else moc + (keys[name] - at))
+            else:
+                tracks[name, kind] = np.broadcast_to(keys[name], moc.shape)
+        return tracks[name, kind]
+
+    # Each frame's two tracks (its segment's first and last key's), then one blend for all frames.
+    a, b = np.empty_like(moc), np.empty_like(moc)
     for i, sg in enumerate(segs):
         m = seg_idx == i
         if not m.any():
@@ -316,12 +333,10 @@ def _foot_track(seg_idx: np.ndarray, w: np.ndarray, segs: list[Segment], ends_of
         names = (ends_of[i], ends_of[i + 1])
         approach = sg.kind in ("to_startle", "to_sustained")
         ka, kb = (DISPLACED if approach and n == "sus" else KEY_KIND[n] for n in names)
-        a, b = track(names[0], ka, m), track(names[1], kb, m)
-        if rotations:
-            out[m] = slerp(a, b, np.broadcast_to(w[m].reshape((-1,) + (1,) * (moc.ndim - 2)), a.shape[:-1]))
-        else:
-            out[m] = a + w[m].reshape((-1,) + (1,) * (moc.ndim - 1)) * (b - a)
-    return out
+        a[m], b[m] = track(names[0], ka)[m], track(names[1], kb)[m]
+    if rotations:
+        return slerp(a, b, np.broadcast_to(w.reshape((-1,) + (1,) * (moc.ndim - 2)), a.shape[:-1]))
+    return a + w.reshape((-1,) + (1,) * (moc.ndim - 1)) * (b - a)
 
 
 @dataclass
@@ -354,36 +369,44 @@ def _step_of(planted: np.ndarray, impact: int) -> _Step | None:
     return _Step(impact, a0, b, rho, ease((idx - a0) / max(b - a0, 1)))
 
 
-def _follow_steps(path: np.ndarray, moc: np.ndarray, held: np.ndarray, step: _Step | None,
+def _follow_steps(path: np.ndarray, moc: np.ndarray, held: np.ndarray, steps: list[_Step | None],
                   w_ret: np.ndarray, hold_from: int, rotations: bool = False) -> np.ndarray:
-    """A foot's track (W, 3) or (W, 4) that does not slide when the mocap steps after the impact (V-A).
+    """The feet's tracks (W, T, 3) or (W, T, 4) that do not slide when the mocap steps after the impact
+    (V-A): a track per column (a foot's point or bone), ``steps`` (T) its foot's step.
 
-    From the sustained key (window index ``hold_from``) through the impact the foot stays ``held`` (its
-    sustained position or orientation).  If the mocap then steps (``step``), the foot takes on the
-    motion of the mocap's foot since the impact (its heel rising, eased in up to the lift-off), swings
-    with it, its offset from it easing out over the mocap's flight, lands where the mocap's foot lands
-    and follows it from there.  ``w_ret`` (W,) is the return's blend weight (0 in the hold): the
+    From the sustained key (window index ``hold_from``) through the impact the foot stays ``held`` (T, ...)
+    (its sustained position or orientation).  If the mocap then steps (its foot's step), the foot takes on
+    the motion of the mocap's foot since the impact (its heel rising, eased in up to the lift-off),
+    swings with it, its offset from it easing out over the mocap's flight, lands where the mocap's foot
+    lands and follows it from there.  ``w_ret`` (W,) is the return's blend weight (0 in the hold): the
     result is blended to the mocap ``moc`` by it, as ``path`` (the plain blend, kept when the mocap does
     not step) is.
     """
-    if step is None:
+    cols = [j for j, st in enumerate(steps) if st is not None]
+    if not cols:
         return path
+    imp = steps[cols[0]].imp
+    if any(steps[j].imp != imp for j in cols):          # (one impact frame for every foot)
+        raise ValueError("the feet's steps start from different impact frames")
     n = len(path)
-    imp, a0 = step.imp, step.a0
-    pre = np.arange(n) <= a0
+    pre = np.arange(n)[:, None] <= np.array([steps[j].a0 for j in cols])      # (W, C)
+    rho = np.stack([steps[j].rho for j in cols], axis=1)
+    e = np.stack([steps[j].e for j in cols], axis=1)
+    moc, held = moc[:, cols], held[cols]
     if rotations:
         moved = quaternion_multiply(moc, quat_conj(moc[imp]))           # the mocap foot's turn since imp
-        ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), moc.shape)
-        early = quaternion_multiply(slerp(ident, moved, step.rho), np.broadcast_to(held, moc.shape))
+        ident = np.array([1.0, 0.0, 0.0, 0.0])                          # (slerp broadcasts)
+        early = quaternion_multiply(slerp(ident, moved, rho), held)
         off = quaternion_multiply(quat_conj(moc[imp]), held)
-        late = quaternion_multiply(moc, slerp(np.broadcast_to(off, moc.shape), ident, step.e))
+        late = quaternion_multiply(moc, slerp(off, ident, e))
     else:
-        early = held + step.rho[:, None] * (moc - moc[imp])
-        late = moc + (1.0 - step.e)[:, None] * (held - moc[imp])
-    hold = np.where(pre.reshape((-1,) + (1,) * (moc.ndim - 1)), early, late)
+        early = held + rho[..., None] * (moc - moc[imp])
+        late = moc + (1.0 - e)[..., None] * (held - moc[imp])
+    hold = np.where(pre[..., None], early, late)
     out = path.copy()
-    h, mo, wr = hold[hold_from:], moc[hold_from:], w_ret[hold_from:]
-    out[hold_from:] = slerp(h, mo, wr) if rotations else h + wr[:, None] * (mo - h)
+    h, mo, wr = hold[hold_from:], moc[hold_from:], w_ret[hold_from:, None]
+    out[hold_from:, cols] = (slerp(h, mo, np.broadcast_to(wr, h.shape[:-1])) if rotations
+                             else h + wr[..., None] * (mo - h))
     return out
 
 
@@ -400,80 +423,286 @@ def _stance_weight(planted: np.ndarray, impact: int, ramp: int) -> np.ndarray:
     return ease(gap / ramp)
 
 
-def _sweep_swivel(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, w: np.ndarray,
-                  reach: float) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, int]]]:
-    """Where the elbow turns to while a hand passes its shoulder on a straight path (Section V-A-1).
+@dataclass
+class _Sweep:
+    """Where the elbows turn to while the hands pass their shoulders (:func:`_sweep_swivel`): (W, S)
+    weights, (W, S, 3) unit normals, and per blend segment (G of them: ``bounds`` (G, 2) first and
+    last window index) and side, whether a hand passes (``active`` (G, S)) and the index into the
+    segment of its closest pass (``closest`` (G, S))."""
 
-    On a straight path passing the shoulder (``root`` (W, 3)) at a distance ``delta``, the
-    shoulder-wrist axis sweeps round the normal of the plane of the shoulder and the path, fastest where
-    the hand passes closest: an elbow off that normal sweeps round with it (the upper arm turned 40-150
-    degrees in one frame), an elbow along it need not move.  Returns (W,) weights, (W, 3) unit normals
-    (perpendicular to the axis) and, per segment concerned, its frames and the index (into them) of
-    its closest pass.  The weight grows as ``delta / reach`` falls through :data:`PASS_NEAR` and is
+    weight: np.ndarray
+    normal: np.ndarray
+    bounds: np.ndarray
+    active: np.ndarray
+    closest: np.ndarray
+
+
+def _segment_bounds(seg_idx: np.ndarray) -> np.ndarray:
+    """(G, 2) the first and last window index of each blend segment present (:func:`_phase` gives them
+    in time order, so each segment's frames are a run)."""
+    step = np.diff(seg_idx)
+    if np.any(step < 0):
+        raise ValueError("blend segments out of order")
+    cut = np.flatnonzero(step) + 1
+    return np.stack([np.concatenate([[0], cut]), np.concatenate([cut - 1, [len(seg_idx) - 1]])], axis=1)
+
+
+@dataclass
+class _Passes:
+    """How close the hands' straight paths pass their shoulders (:func:`_passes`), per blend segment (G:
+    ``bounds`` (G, 2) first and last window index, ``seg`` (W,) each frame's) and side (S): the window
+    index of the closest pass (``at`` (G, S)), how much it counts (``amount`` (G, S), 0-1, by
+    :data:`PASS_NEAR`), whether it counts at all (``active``), and the unit normal of the plane of the
+    path and the shoulder on that frame (``normal`` (G, S, 3))."""
+
+    bounds: np.ndarray
+    seg: np.ndarray
+    at: np.ndarray
+    amount: np.ndarray
+    active: np.ndarray
+    normal: np.ndarray
+
+
+def _passes(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, reach: np.ndarray) -> _Passes:
+    """Where the hands (``target`` (W, S, 3), on straight paths within each blend segment) pass their
+    shoulders (``root`` (W, S, 3)) closest, and how close: the distance ``delta`` of the shoulder from
+    the path on the frame the hand is nearest it, against :data:`PASS_NEAR` of the arm's length
+    ``reach`` (S,).  Segments of fewer than three frames, or with a path of no length, never count."""
+    bounds = _segment_bounds(seg_idx)
+    first, last = bounds[:, 0], bounds[:, 1]
+    line = target[last] - target[first]                             # (G, S, 3)
+    line_n = np.linalg.norm(line, axis=-1)
+    axis = target - root
+    dist = np.linalg.norm(axis, axis=-1)                              # (W, S)
+    span = np.arange(int((last - first).max()) + 1)
+    rows = np.minimum(first[:, None] + span, last[:, None])            # (G, L) each segment's frames
+    inside = (first[:, None] + span <= last[:, None])[..., None]
+    at = first[:, None] + np.argmin(np.where(inside, dist[rows], np.inf), axis=1)          # (G, S)
+    sides = np.arange(root.shape[1])
+    nrm = cross3(axis[at, sides], line)
+    nrm_n = np.linalg.norm(nrm, axis=-1)
+    delta = nrm_n / np.where(line_n > 0, line_n, 1.0)
+    amount = ease((PASS_NEAR[1] - delta / reach) / (PASS_NEAR[1] - PASS_NEAR[0]))
+    active = ((last - first + 1 >= 3)[:, None] & ~(line_n < 1e-9 * reach) & (amount > 0.0))
+    seg = np.searchsorted(first, np.arange(len(seg_idx)), "right") - 1     # each frame's segment (row)
+    return _Passes(bounds, seg, at, amount, active, nrm / np.maximum(nrm_n, 1e-300)[..., None])
+
+
+def _sweep_swivel(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, w: np.ndarray,
+                  reach: np.ndarray) -> _Sweep:
+    """Where the elbows turn to while the hands pass their shoulders on straight paths (Section V-A-1).
+
+    On a straight path passing the shoulder (``root`` (W, S, 3), a side per column) at a distance
+    ``delta``, the shoulder-wrist axis sweeps round the normal of the plane of the shoulder and the path,
+    fastest where the hand passes closest: an elbow off that normal sweeps round with it (the upper arm
+    turned 40-150 degrees in one frame), an elbow along it need not move.  The normal is the plane's on
+    the frame of the closest pass (:func:`_passes`), made perpendicular to each frame's axis: the plane
+    through the moving shoulder turns as fast as the axis where the path passes close (on CMU 131 the
+    elbows whipped round with it at 2400 deg/s).  Returns a :class:`_Sweep`: per frame, weights and unit
+    normals, and per segment of three frames or more, whether the hand passes and its closest pass.  The
+    weight grows as ``delta / reach`` ((S,) arm lengths) falls through :data:`PASS_NEAR` and is
     ``4 w (1 - w)`` of that over the segment: nothing on the keys.
     """
-    n = len(root)
-    weight = np.zeros(n)
-    normal = np.zeros((n, 3))
-    passes = []
-    for i in np.unique(seg_idx):
-        m = np.flatnonzero(seg_idx == i)
-        if len(m) < 3:
-            continue
-        line = target[m[-1]] - target[m[0]]
-        if np.linalg.norm(line) < 1e-9 * reach:
-            continue
-        axis = target[m] - root[m]
-        c = int(np.argmin(np.linalg.norm(axis, axis=1)))
-        delta = np.linalg.norm(np.cross(axis[c], line)) / np.linalg.norm(line)
-        amount = float(ease((PASS_NEAR[1] - delta / reach) / (PASS_NEAR[1] - PASS_NEAR[0])))
-        if amount <= 0.0:
-            continue
-        nrm = cross3(axis, np.broadcast_to(line, axis.shape))
-        normal[m] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-        weight[m] = amount * 4.0 * w[m] * (1.0 - w[m])
-        passes.append((m, c))
-    return weight, normal, passes
+    ps = _passes(root, target, seg_idx, reach)
+    on = ps.active[ps.seg]                                           # (W, S)
+    axis = unit((target - root).reshape(-1, 3)).reshape(target.shape)
+    n = ps.normal[ps.seg]
+    nrm = n - np.sum(n * axis, axis=-1, keepdims=True) * axis
+    nrm_n = np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+    normal = np.where(on[..., None], nrm / nrm_n, 0.0)
+    weight = np.where(on, ps.amount[ps.seg] * 4.0 * w[:, None] * (1.0 - w[:, None]), 0.0)
+    return _Sweep(weight, normal, ps.bounds, ps.active, ps.at - ps.bounds[:, :1])
 
 
-def _lean_elbow(pole: np.ndarray, axis: np.ndarray, sweep: tuple) -> np.ndarray:
-    """The poles (W, 3) turned about the shoulder-wrist ``axis`` (W, 3, unit) toward the sweep normals of
-    :func:`_sweep_swivel` by its weights, on the side the elbow leans to where the hand passes closest
-    (angles unwrapped from there along the segment, so the turn never jumps)."""
-    weight, normal, passes = sweep
-    if not passes:
-        return pole
-    o = pole - np.sum(pole * axis, axis=1, keepdims=True) * axis
-    o = unit(o)
-    out = pole.copy()
-    for m, c in passes:
-        nm = normal[m]
-        ang = np.arctan2(np.sum(cross3(o[m], nm) * axis[m], axis=1), np.sum(o[m] * nm, axis=1))
-        if abs(ang[c]) > np.pi / 2:
-            ang = np.arctan2(np.sum(cross3(o[m], -nm) * axis[m], axis=1), np.sum(o[m] * -nm, axis=1))
-        ang = np.concatenate([np.unwrap(ang[:c + 1][::-1])[::-1][:-1], np.unwrap(ang[c:])])
-        out[m] = _rotate_about(o[m], axis[m], weight[m] * ang)
+def _arm_bend(r: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
+    """How far an arm of bones ``l1``, ``l2`` (broadcast) bends to put its wrist ``r`` (...) from its
+    shoulder: the elbow's angle plus the upper arm's angle off the shoulder-wrist axis, that one unfolded
+    (it rises, then falls, with ``r``) so that the measure grows with ``r`` and its change is the angle
+    both joints turn through (radians; ``r`` clamped to the arm's reach, as the IK clamps it)."""
+    r = np.clip(r, np.abs(l1 - l2), l1 + l2)
+    elbow = np.arccos(np.clip((l1 * l1 + l2 * l2 - r * r) / (2.0 * l1 * l2), -1.0, 1.0))
+    up = np.arccos(np.clip((l1 * l1 + r * r - l2 * l2) / (2.0 * l1 * np.maximum(r, 1e-300)), -1.0, 1.0))
+    top2 = l1 * l1 - l2 * l2             # the upper arm is furthest off the axis at r^2 = l1^2 - l2^2
+    top = np.arccos(np.clip(np.sqrt(np.maximum(top2, 0.0)) / l1, -1.0, 1.0))
+    return elbow + np.where(r * r <= top2, up, 2.0 * top - up)
+
+
+def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """Row-wise :func:`numpy.interp` of ``fp`` (R, L, C) at ``x`` (M,) (every row's) in ``xp`` (R, L)
+    (non-decreasing, within [0, 1], as ``x``), held beyond each row's ends: (R, M, C)."""
+    rows, n = xp.shape
+    off = 2.0 * np.arange(rows)[:, None]            # the rows one after the other, 2 apart, with their
+    xs = np.concatenate([off - 0.5, xp + off, off + 1.5], axis=1).ravel()       # ends held by sentinels
+    fs = np.concatenate([fp[:, :1], fp, fp[:, -1:]], axis=1).reshape(rows * (n + 2), -1)
+    at = (x + off).ravel()
+    return np.stack([np.interp(at, xs, fs[:, c]) for c in range(fs.shape[1])], axis=-1).reshape(
+        rows, len(x), -1)
+
+
+#: The hands' pace along their lines (:func:`_hand_pace`): samples of a segment's weight, samples of the
+#: arm's bend over its reach, and damped Gauss-Newton steps.
+PACE_SAMPLES: int = 65
+PACE_BEND_SAMPLES: int = 257
+PACE_STEPS: int = 3
+_PACE_GRID = np.linspace(0.0, 1.0, PACE_SAMPLES)
+_BEND_GRID = np.linspace(0.0, 1.0, PACE_BEND_SAMPLES)
+
+
+def _hand_pace(root: np.ndarray, start: np.ndarray, end: np.ndarray, seg_idx: np.ndarray, w: np.ndarray,
+               bones: np.ndarray) -> np.ndarray:
+    """(W, S) how far along its straight line each hand is on each frame (Section V-A-1): 0 on ``start``,
+    1 on ``end`` ((W, S, 3), each frame's segment's key positions).
+
+    The paper prescribes the hands' paths, straight from key to key, not their pace.  Evenly in distance
+    (the segment's eased weight ``w``), a line passing the shoulder (``root`` (W, S, 3)) at a distance
+    ``delta`` turns the shoulder-wrist axis at ``v / delta`` as the hand goes by: the Eyes provocation
+    clip's right hand, returning from above its shoulder to its side 2-4 cm from the shoulder, turned
+    the axis at 3500 deg/s, and the upper arm, held on the cone about the axis that the elbow's bend
+    allows there, at 1750 deg/s (the mocap's at 45; paced, at 1090).  So where a line passes close
+    (:func:`_passes`) the hand is paced by what the arm does instead: the pace that spreads the arm's
+    motion evenly over the segment's weight, the minimum over paces ``u(w)`` (0 to 1, never back) of
+    the energy ``sum |F(u_k, w_k) - F(u_k-1, w_k-1)|^2`` on :data:`PACE_SAMPLES` samples of ``w``, ``F``
+    the arm's state seen from the shoulder at that weight (the shoulder moves with the body): the axis's
+    direction, the arm's bend (:func:`_arm_bend`, tabulated) and the distance along the line in arm
+    lengths (travel costs a little too); :data:`PACE_STEPS` damped Gauss-Newton steps from the even pace
+    (the normal equations are tridiagonal).  The hand keeps its line and its keys (0 and 1 at the
+    segment's ends, with zero slope in time where ``w`` has it); the pace is blended with the even one by
+    how close the line passes (``amount``, as :func:`_sweep_swivel` leans the elbow).  ``bones`` (S, 2):
+    each arm's upper and lower bone lengths.
+    """
+    reach = bones.sum(axis=1)
+    d = end - start
+    out = np.broadcast_to(w[:, None], d.shape[:2]).copy()
+    ps = _passes(root, start + w[:, None, None] * d, seg_idx, reach)
+    g, j = np.nonzero(ps.active)
+    rows = len(g)
+    if not rows:
+        return out
+    first, last = ps.bounds[g, 0], ps.bounds[g, 1]
+    frames = np.minimum(first[:, None] + np.arange(int((last - first).max()) + 1), last[:, None])   # (R, L)
+    wf = w[frames]
+    grid, n, nb = _PACE_GRID, PACE_SAMPLES, PACE_BEND_SAMPLES
+    rel0 = start[first, j][:, None] - _interp_rows(grid, wf, root[frames, j[:, None]])   # line - shoulder
+    dd = d[first, j][:, None]                                          # (R, 1, 3)
+    dd_n = np.broadcast_to(dd, (rows, n, 3))
+    a2 = np.einsum("rnk,rnk->rn", dd, dd) / reach[j][:, None] ** 2     # (R, 1) the travel's weight, squared
+    # The bend tabulated over 0..reach (piecewise linear: its slope is the table's, bounded where the
+    # arm folds or stretches fully).
+    scale = (nb - 1) / reach[j][:, None]
+    table = _arm_bend(_BEND_GRID * reach[j][:, None], bones[j, :1], bones[j, 1:])      # (R, NB)
+    rr = np.arange(rows)[:, None]
+
+    def state(u: np.ndarray) -> tuple:
+        """The arm's state on paces ``u`` (R, N): its steps from sample to sample (R, N-1, 4) (the
+        axis's and the bend's) and the pace's (R, N-1), their energies (R,), and the state's slopes in
+        ``u`` (R, N, 4)."""
+        p = rel0 + u[..., None] * dd
+        r = np.sqrt(np.einsum("rnk,rnk->rn", p, p))
+        inv = 1.0 / np.maximum(r, 1e-300)
+        f = np.empty((rows, n, 4))
+        jac = np.empty((rows, n, 4))
+        f[..., :3] = p * inv[..., None]
+        dr = np.einsum("rnk,rnk->rn", f[..., :3], dd_n)
+        x = np.minimum(r * scale, nb - 1.0 - 1e-9)
+        k = x.astype(int)
+        h0, h1 = table[rr, k], table[rr, k + 1]
+        f[..., 3] = h0 + (x - k) * (h1 - h0)
+        jac[..., :3] = (dd - f[..., :3] * dr[..., None]) * inv[..., None]
+        jac[..., 3] = (h1 - h0) * scale * dr
+        rf, ru = f[:, 1:] - f[:, :-1], u[:, 1:] - u[:, :-1]
+        return rf, ru, np.einsum("rnk,rnk->r", rf, rf) + a2[:, 0] * np.einsum("rn,rn->r", ru, ru), jac
+
+    m = n - 2                                       # the unknowns: each row's inner samples
+    u = np.broadcast_to(grid, (rows, n)).copy()
+    st = state(u)
+    damp = np.full((rows, 1), 1e-3)
+    band = np.zeros((3, rows, m))
+    for _ in range(PACE_STEPS):
+        rf, ru, e, jac = st
+        # The residuals are the steps; the gradient (halved) and the Gauss-Newton matrix of the inner
+        # samples: diagonal 2 |J_k|^2, off-diagonal -J_k . J_k+1 (no coupling between rows).
+        ji = jac[:, 1:-1]
+        grad = np.einsum("rnk,rnk->rn", ji, rf[:, :-1] - rf[:, 1:]) + a2 * (ru[:, :-1] - ru[:, 1:])
+        band[1] = 2.0 * (np.einsum("rnk,rnk->rn", ji, ji) + a2) * (1.0 + damp)
+        off = -(np.einsum("rnk,rnk->rn", ji[:, :-1], ji[:, 1:]) + a2)
+        band[0, :, 1:] = off
+        band[2, :, :-1] = off
+        step = solve_banded((1, 1), band.reshape(3, -1), -grad.ravel(), check_finite=False).reshape(rows, m)
+        trial = u.copy()
+        trial[:, 1:-1] = np.clip(u[:, 1:-1] + step, 0.0, 1.0)
+        trial = np.maximum.accumulate(trial, axis=1)                      # never back along the line
+        st_t = state(trial)
+        better = st_t[2] < e
+        if better.all():
+            u, st = trial, st_t
+        elif better.any():
+            u = np.where(better[:, None], trial, u)
+            st = tuple(np.where(better.reshape((-1,) + (1,) * (was.ndim - 1)), now, was)
+                       for was, now in zip(st, st_t, strict=True))
+        damp = np.where(better[:, None], 0.3 * damp, 10.0 * damp)
+    # The pace on each row's frames (the samples are even in w), blended by how close the line passes.
+    x = wf * (n - 1)
+    k = np.minimum(x.astype(int), n - 2)
+    paced = u[rr, k] + (x - k) * (u[rr, k + 1] - u[rr, k])
+    inner = (wf > 0.0) & (wf < 1.0)
+    out[frames, j[:, None]] = np.where(inner, wf + ps.amount[g, j][:, None] * (paced - wf), wf)
     return out
 
 
+def _lean_elbow(pole: np.ndarray, axis: np.ndarray, sweep: _Sweep) -> np.ndarray:
+    """The poles (W, S, 3) turned about the shoulder-wrist ``axis`` (W, S, 3, unit) toward the sweep
+    normals of :func:`_sweep_swivel` by its weights, on the side the elbow leans to where the hand passes
+    closest (angles unwrapped from there along the segment, so the turn never jumps)."""
+    if not sweep.active.any():
+        return pole
+    o = unit(pole - np.sum(pole * axis, axis=-1, keepdims=True) * axis)
+    nm = sweep.normal
+    # The angles to the normals and (exactly: negation is) to their opposites.
+    sn, cs = np.sum(cross3(o, nm) * axis, axis=-1), np.sum(o * nm, axis=-1)
+    ang, alt = np.arctan2(sn, cs), np.arctan2(-sn, -cs)                                          # (W, S)
+    first, last = sweep.bounds[:, 0], sweep.bounds[:, 1]
+    sides = np.arange(pole.shape[1])
+    at = first[:, None] + sweep.closest                            # (G, S) the closest pass's frame
+    use_alt = np.abs(ang[at, sides]) > np.pi / 2                  # lean the other way
+    seg = np.searchsorted(first, np.arange(len(pole)), "right") - 1
+    ang = np.where(use_alt[seg], alt, ang)
+    # Unwrapped from the closest pass forward and backward: (G, S, L) runs of frames from there.
+    span = np.arange(int((last - first).max()) + 1)
+    fwd = np.minimum(at[..., None] + span, last[:, None, None])
+    bwd = np.maximum(at[..., None] - span, first[:, None, None])
+    col = sides[None, :, None]
+    ahead = np.unwrap(ang[fwd, col], axis=-1)
+    behind = np.unwrap(ang[bwd, col], axis=-1)
+    out = np.zeros_like(ang)
+    keep_b = (at[..., None] - span >= first[:, None, None]) & sweep.active[..., None]
+    keep_f = (at[..., None] + span <= last[:, None, None]) & sweep.active[..., None]
+    g, sd, j = np.nonzero(keep_b)
+    out[bwd[g, sd, j], sd] = behind[g, sd, j]
+    g, sd, j = np.nonzero(keep_f)
+    out[fwd[g, sd, j], sd] = ahead[g, sd, j]
+    on = sweep.active[seg]
+    turned = _rotate_about(o, axis, np.where(on, sweep.weight * out, 0.0))
+    return np.where(on[..., None], turned, pole)
+
+
 def _rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """(K, 3) vectors ``v`` turned by ``angle`` (K,) about the unit ``axis`` (K, 3) (Rodrigues)."""
-    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    return v * c + cross3(axis, v) * s + axis * (np.sum(axis * v, axis=1, keepdims=True) * (1.0 - c))
+    """(..., 3) vectors ``v`` turned by ``angle`` (...) about the unit ``axis`` (..., 3) (Rodrigues)."""
+    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
+    return v * c + cross3(axis, v) * s + axis * (np.sum(axis * v, axis=-1, keepdims=True) * (1.0 - c))
 
 
-def _soft_reach_drop(hip: np.ndarray, ankle: np.ndarray, length: float) -> np.ndarray:
-    """(W,) how far to lower a hip (W, 3) above its ankle (W, 3) for a leg of ``length`` (SOFT_REACH)."""
-    d = hip - ankle
-    dist = np.linalg.norm(d, axis=1)
+def _soft_reach_drop(d: np.ndarray, length: np.ndarray | float) -> np.ndarray:
+    """(W, ...) how far to lower hips ``d`` (W, ..., 3) above their ankles for legs of ``length`` (...)
+    (SOFT_REACH)."""
+    dist = np.sqrt(np.sum(d * d, axis=-1))          # np.linalg.norm's arithmetic
     lo, hi = SOFT_REACH[0] * length, SOFT_REACH[1] * length
     band = 2.0 * (hi - lo)
     excess = np.maximum(dist - lo, 0.0)
     ease_out = np.where(excess <= band, excess ** 2 / (2.0 * band), excess - band / 2.0)
     want = dist - ease_out
-    horiz2 = d[:, 0] ** 2 + d[:, 1] ** 2
+    horiz2 = d[..., 0] ** 2 + d[..., 1] ** 2
     top = np.sqrt(np.maximum(want ** 2 - horiz2, 0.0))
-    return np.where(excess > 0, np.maximum(d[:, 2] - top, 0.0), 0.0)
+    return np.where(excess > 0, np.maximum(d[..., 2] - top, 0.0), 0.0)
 
 
 def _spread(corr: np.ndarray, radius: int) -> np.ndarray:
@@ -483,16 +712,17 @@ def _spread(corr: np.ndarray, radius: int) -> np.ndarray:
     n = len(corr)
     if n < 2:
         return corr
-    pad = np.pad(corr, ((radius, radius), (0, 0)), mode="edge")
-    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * radius + 1, axis=0)     # (W, 2, 2r+1)
-    pick = np.take_along_axis(win, np.abs(win).argmax(axis=2)[..., None], axis=2)[..., 0]
-    pad = np.pad(pick, ((radius, radius), (0, 0)), mode="edge")
+    # Each frame's window of 2 r + 1 frames, the ends repeated beyond the window's edges.
+    win = np.clip(np.arange(n)[:, None] + np.arange(-radius, radius + 1), 0, n - 1)      # (W, 2r+1)
+    vals = corr[win]                                                                   # (W, 2r+1, 2)
+    pick = np.take_along_axis(vals, np.abs(vals).argmax(axis=1)[:, None], axis=1)[:, 0]
+    pad = pick[np.clip(np.arange(-radius, n + radius), 0, n - 1)]
     kernel = np.ones(2 * radius + 1) / (2 * radius + 1)
     return np.stack([np.convolve(pad[:, j], kernel, mode="valid") for j in range(corr.shape[1])], axis=1)
 
 
-def _even_forearm_twist(rig: PointRig, state, side: str, seg_idx: np.ndarray, w: np.ndarray) -> None:
-    """Even out the twist of a re-solved forearm about its own axis in ``state`` (Section V-A-1).
+def _even_forearm_twist(rig: PointRig, state, seg_idx: np.ndarray, w: np.ndarray) -> None:
+    """Even out the twist of the re-solved forearms about their own axes in ``state`` (Section V-A-1).
 
     The arm's IK turns the upper arm and then the forearm onto their new directions by shortest arcs;
     that leaves the forearm's twist about its own axis (relative to the upper arm) to chance: where the
@@ -500,45 +730,79 @@ def _even_forearm_twist(rig: PointRig, state, side: str, seg_idx: np.ndarray, w:
     back.  Within each blend segment the forearm is turned about its axis so that its twist changes
     evenly with the segment's eased weight ``w`` (W,) instead: by the twist the IK gives it over the
     whole segment, spread like the blend.  Its direction, and everything on the keys (the segment
-    ends), stay as they are; the hand turns with it.
+    ends), stay as they are; the hand turns with it.  Both arms at once.
     """
-    upper, fore, hand = rig.arm[side]
-    parent = int(rig.skel.parents[fore])
-    if parent not in rig.slot:
+    fores = [rig.arm[s][1] for s in SIDES if int(rig.skel.parents[rig.arm[s][1]]) in rig.slot]
+    if not fores:
         return
+    parents = [int(rig.skel.parents[f]) for f in fores]
     worlds = rig.worlds if len(rig.worlds) == len(state.points) else rig.worlds[[0]]
-    par = _unit_columns(state.deltas[:, rig.slot[parent]] @ worlds[:, parent, :3, :3])
-    cur = _unit_columns(state.deltas[:, rig.slot[fore]] @ worlds[:, fore, :3, :3])
-    local = matrices_to_quaternions(np.transpose(par, (0, 2, 1)) @ cur)
-    step = quaternion_multiply(quat_conj(local[:-1]), local[1:])
-    step = np.where(step[:, :1] < 0, -step, step)
-    twist = np.concatenate([[0.0], 2.0 * np.arctan2(step[:, 2], step[:, 0])])    # about the bone's Y
-    twist = (twist + np.pi) % (2.0 * np.pi) - np.pi
-    turn = np.zeros(len(local))
-    for i in np.unique(seg_idx):
-        m = np.flatnonzero(seg_idx == i)
-        total = np.cumsum(twist[m])
-        net = (total[-1] + np.pi) % (2.0 * np.pi) - np.pi      # the least twist from key to key
-        turn[m] = w[m] * net - total
-    if not np.any(np.abs(turn) > 1e-9):
-        return
-    q_turn = np.zeros((len(turn), 4))
-    q_turn[:, 0], q_turn[:, 2] = np.cos(turn / 2.0), np.sin(turn / 2.0)
-    new = par @ quaternions_to_matrices(quaternion_multiply(local, q_turn))
-    fix = new @ np.transpose(cur, (0, 2, 1))            # a turn about the forearm's axis, in world
-    state.deltas[:, rig.sub[fore]] = fix[:, None] @ state.deltas[:, rig.sub[fore]]
-    elbow = state.points[:, rig.head_point(fore)][:, None]
-    m = rig.moved[fore]
-    state.points[:, m] = elbow + np.einsum("kij,knj->kni", fix, state.points[:, m] - elbow)
+    both = parents + fores
+    rot = _unit_columns(state.deltas[:, [rig.slot[b] for b in both]] @ worlds[:, both, :3, :3])
+    par, cur = rot[:, :len(fores)], rot[:, len(fores):]                  # (K, S, 3, 3)
+    # The forearm's turn relative to the upper arm from each frame to the next, S = L_{t-1}^T L_t with
+    # L = par^T cur; its twist about the bone's Y is 2 atan2(y, w) of its quaternion, and
+    # (S02 - S20, 1 + trace S) = 4 w (y, w).
+    local = _t(par) @ cur
+    step = _t(local[:-1]) @ local[1:]
+    twist = 2.0 * np.arctan2(step[..., 0, 2] - step[..., 2, 0],
+                             1.0 + step[..., 0, 0] + step[..., 1, 1] + step[..., 2, 2])
+    twist = np.concatenate([np.zeros((1, len(fores))), twist])
+    twist = (twist + np.pi) % (2.0 * np.pi) - np.pi                       # about the bones' Y
+    # Each segment's twist summed from its first frame ((G, L) runs of frames, padded with nothing).
+    bounds = _segment_bounds(seg_idx)
+    span = np.arange(int((bounds[:, 1] - bounds[:, 0]).max()) + 1)
+    frames = bounds[:, :1] + span                                         # (G, L)
+    inside = frames <= bounds[:, 1:]
+    frames = np.minimum(frames, bounds[:, 1:])
+    total = np.cumsum(np.where(inside[..., None], twist[frames], 0.0), axis=1)   # (G, L, S)
+    net = (total[np.arange(len(bounds)), bounds[:, 1] - bounds[:, 0]] + np.pi) % (2.0 * np.pi) - np.pi
+    turn = np.empty(twist.shape)
+    g, j = np.nonzero(inside)
+    turn[frames[g, j]] = w[frames[g, j], None] * net[g] - total[g, j]    # the least twist from key to key
+    # The forearm turned about its own Y axis: par R(local) R_y(turn) = cur R_y(turn), so in world
+    # cur R_y(turn) cur^T.
+    c, sn = np.cos(turn), np.sin(turn)
+    r_y = np.zeros(turn.shape + (3, 3))
+    r_y[..., 0, 0] = r_y[..., 2, 2] = c
+    r_y[..., 0, 2], r_y[..., 2, 0] = sn, -sn
+    r_y[..., 1, 1] = 1.0
+    fix = cur @ r_y @ _t(cur)
+    for j, fore in enumerate(fores):
+        if not np.any(np.abs(turn[:, j]) > 1e-9):
+            continue
+        state.deltas[:, rig.sub[fore]] = fix[:, j, None] @ state.deltas[:, rig.sub[fore]]
+        elbow = state.points[:, rig.head_point(fore)][:, None]
+        m = rig.moved[fore]
+        state.points[:, m] = elbow + (state.points[:, m] - elbow) @ _t(fix[:, j])
+
+
+def _t(m: np.ndarray) -> np.ndarray:
+    """The transposes of (..., 3, 3) matrices, contiguous (a batched matmul of strided ones is slow)."""
+    return np.ascontiguousarray(np.swapaxes(m, -1, -2))
 
 
 def _unit_columns(m: np.ndarray) -> np.ndarray:
     """3x3 matrices (..., 3, 3) made rotations: unit columns for a uniformly scaled rotation, the nearest
-    rotation (polar decomposition) where the columns are not orthogonal (a non-uniformly scaled object)."""
-    u = m / np.linalg.norm(m, axis=-2, keepdims=True)
-    gram = np.swapaxes(u, -1, -2) @ u
-    if np.allclose(gram, np.eye(3), atol=1e-9):
+    rotation (polar decomposition) where the columns are not orthogonal (a non-uniformly scaled object,
+    or rounding: the nearly orthogonal ones by Newton-Schulz steps, which converge on the same polar
+    factor as the SVD, quadratically, in two or three steps)."""
+    u = m / np.sqrt(np.sum(m * m, axis=-2, keepdims=True))      # np.linalg.norm's arithmetic
+    gram = _t(u) @ u
+    eye = np.eye(3)
+    if np.all(np.abs(gram - eye) <= 1e-9 + 1e-5 * eye):       # np.allclose(gram, eye, atol=1e-9)
         return u
+    det = det3(m)
+    if np.all(det > 0.0):
+        x = m / np.cbrt(det)[..., None, None]
+        for _ in range(6):
+            e = _t(x) @ x
+            err = np.abs(e - eye).max()
+            if not err < 1e-3:
+                break
+            x = x @ (1.5 * eye - 0.5 * e)
+            if err < 1e-9:      # the error after this step is about the square of that: rounding
+                return x
     return nearest_rotations(m.reshape(-1, 3, 3)).reshape(m.shape)
 
 
@@ -550,35 +814,45 @@ def _hang_foot(rig: PointRig, state, side: str, amount: np.ndarray) -> None:
         return
     _, shin, foot = rig.leg[side]
     d_shin = state.deltas[:, rig.slot[shin]]
-    ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), (len(amount), 4))
+    ident = np.array([1.0, 0.0, 0.0, 0.0])                              # (slerp broadcasts)
     turn = quaternions_to_matrices(slerp(ident, matrices_to_quaternions(d_shin), amount))
     sub = rig.sub[foot]
     state.deltas[:, sub] = turn[:, None] @ state.deltas[:, sub]
     mask = rig.foot_mask[side]
     ankle = state.points[:, rig.head_point(foot)][:, None]
-    state.points[:, mask] = ankle + np.einsum("kij,knj->kni", turn, state.points[:, mask] - ankle)
+    state.points[:, mask] = ankle + (state.points[:, mask] - ankle) @ _t(turn)
 
 
 def _arm_rotations(obj_inv: np.ndarray, world: np.ndarray) -> np.ndarray:
-    """(F, 4) armature-space rotations (unit quaternions) of bone world matrices (F, 4, 4)."""
-    m = obj_inv[:3, :3] @ world[:, :3, :3]
-    return matrices_to_quaternions(m / np.linalg.norm(m, axis=1, keepdims=True))
+    """(F, ..., 4) armature-space rotations (unit quaternions) of bone world matrices (F, ..., 4, 4)."""
+    m = obj_inv[:3, :3] @ world[..., :3, :3]
+    return matrices_to_quaternions(m / np.linalg.norm(m, axis=-2, keepdims=True))
 
 
-def _orient_subtree(world: np.ndarray, skel, bone: int, rot: np.ndarray, obj: np.ndarray,
+def _orient_subtree(world: np.ndarray, skel, bones: list[int], rot: np.ndarray, obj: np.ndarray,
                     obj_inv: np.ndarray) -> None:
-    """Turn bone ``bone`` and everything it carries about its head so that the bone's armature-space
-    orientation becomes ``rot`` (F, 3, 3); ``world`` (F, B, 4, 4) is changed in place."""
-    arm = obj_inv @ world[:, bone]
-    cur = arm[:, :3, :3] / np.linalg.norm(arm[:, :3, :3], axis=1, keepdims=True)
-    g = rot @ np.transpose(cur, (0, 2, 1))
-    head = arm[:, :3, 3]
-    x = np.broadcast_to(np.eye(4), (len(world), 4, 4)).copy()
-    x[:, :3, :3] = g
-    x[:, :3, 3] = head - np.einsum("fij,fj->fi", g, head)
-    x = obj @ x @ obj_inv
-    sub = [bone] + [b for b in range(len(skel)) if bone in skel.ancestors(b)]
-    world[:, sub] = x[:, None] @ world[:, sub]
+    """Turn bones ``bones`` (none carrying another) and everything each carries about its head so that
+    the bones' armature-space orientations become ``rot`` (F, len(bones), 3, 3); ``world`` (F, B, 4, 4)
+    is changed in place."""
+    plain = np.array_equal(obj, np.eye(4))       # the usual armature: world = armature space
+    arm = world[:, bones] if plain else obj_inv @ world[:, bones]
+    cur = arm[..., :3, :3] / np.linalg.norm(arm[..., :3, :3], axis=-2, keepdims=True)
+    g = rot @ _t(cur)
+    head = arm[..., :3, 3]
+    x = np.broadcast_to(np.eye(4), g.shape[:-2] + (4, 4)).copy()
+    x[..., :3, :3] = g
+    x[..., :3, 3] = head - np.einsum("fbij,fbj->fbi", g, head)
+    if not plain:
+        x = obj @ x @ obj_inv
+    parents = np.asarray(skel.parents)
+    for j, bone in enumerate(bones):
+        sub = np.arange(len(parents)) == bone           # the bone and its descendants
+        while True:
+            more = sub | ((parents >= 0) & sub[parents])
+            if np.array_equal(more, sub):
+                break
+            sub = more
+        world[:, sub] = x[:, j, None] @ world[:, sub]
 
 
 @single_blas_thread
@@ -604,7 +878,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
                          f"({t.ret:.1f})")
     frames = frames_all[sel]
     k = len(frames)
-    win_world = world[sel]
+    win_world = world[sel[0]:sel[-1] + 1] if sel[-1] - sel[0] + 1 == len(sel) else world[sel]   # a view
 
     def index_of(frame: float) -> int:
         return int(np.argmin(np.abs(frames_all - frame)))
@@ -624,7 +898,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     segs = _segments(t, startle_frame)
     segs[-2].start = segs[-3].end = float(frames_all[i_p])  # the hold starts on the sustained key
     seg_idx, w = _phase(frames, segs)
-    kinds = np.array([segs[i].kind for i in seg_idx])
+    kinds = np.array([sg.kind for sg in segs])[seg_idx]
     ends_of = ["rec", "st", "sus", "sus", "ret"] if i_s is not None else ["rec", "sus", "sus", "ret"]
     key_index = {"rec": 0, "sus": _local(frames, i_p, frames_all), "ret": k - 1}
     if i_s is not None:
@@ -637,55 +911,66 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     stance = {s: _stance_weight(flags[s], k_impact, max(1, int(round(EDGE_S * fps)))) for s in SIDES}
 
     # ---- 1. Rotations and locations: the mocap in warped time, displaced toward the keys.
-    q_clip = normalise_quaternions(clip.rotation[sel])     # (W, B, 4)
+    q_clip = _unit_quaternions(clip.rotation[sel])     # (W, B, 4)
     l_clip = clip.location[sel]
-    sus = poses.sustained.pose
-    key_rot = {"sus": sus.rotation[0]}
-    key_loc = {"sus": sus.location[0]}
-    key_world = {"sus": world_matrices(skel, sus)[0]}
+    key_pose = {"sus": poses.sustained.pose}
     if i_s is not None:
-        key_rot["st"] = poses.startle.rotation[0]
-        key_loc["st"] = poses.startle.location[0]
-        key_world["st"] = world_matrices(skel, poses.startle)[0]
+        key_pose["st"] = poses.startle
+    names = list(key_pose)
+    key_rot = {n: p.rotation[0] for n, p in key_pose.items()}
+    key_loc = {n: p.location[0] for n, p in key_pose.items()}
     wi = np.interp(_time_warp(frames, segs), frames, np.arange(k))   # window index of the warped time
-    base = {n: np.array([wi[key_index[n]]]) for n in key_rot}         # ... on each key's frame
-    disp_rot = {n: quaternion_multiply(quat_conj(_sample(q_clip, base[n], True)[0]), q)
-                for n, q in key_rot.items()}
-    disp_loc = {n: v - _sample(l_clip, base[n])[0] for n, v in key_loc.items()}
-    rot = _warped_blend(_sample(q_clip, wi, True), q_clip, disp_rot, key_rot["sus"], seg_idx, w, segs,
-                        ends_of, True)
-    loc = _warped_blend(_sample(l_clip, wi), l_clip, disp_loc, key_loc["sus"], seg_idx, w, segs, ends_of)
-    # The feet: the bones below the ankle by their local rotations, the ankle bone by its orientation
-    # (which the legs' IK keeps), set after the blended pose's forward kinematics.
-    for s in SIDES:
-        for b in [skel.index(n) for n in model.role_map.get(f"toe_{s}") or []]:
-            qb = _foot_track(seg_idx, w, segs, ends_of, q_clip[:, b], {n: q[b] for n, q in key_rot.items()},
-                             key_index, rotations=True)
-            rot[:, b] = _follow_steps(qb, q_clip[:, b], key_rot["sus"][b], steps[s], w_ret, k_sus, True)
-    blended = PoseChannels(frames.copy(), loc, normalise_quaternions(rot), clip.scale[sel].copy())
-    bworld = world_matrices(skel, blended)
+    at_keys = np.array([wi[key_index[n]] for n in names])            # ... on each key's frame
+    q_keys = _sample(q_clip, at_keys, True)
+    l_keys = _sample(l_clip, at_keys)
+    disp_rot = {n: quaternion_multiply(quat_conj(q_keys[i]), key_rot[n]) for i, n in enumerate(names)}
+    disp_loc = {n: key_loc[n] - l_keys[i] for i, n in enumerate(names)}
+    # The warped time is only shown on the way to the keys (:func:`_warped_blend`).
+    toward = np.flatnonzero(np.isin(kinds, ("to_startle", "to_sustained")))
+    rot = _warped_blend(_sample_rows(q_clip, wi, toward, True), q_clip, disp_rot, key_rot["sus"], seg_idx, w,
+                        segs, ends_of, True)
+    loc = _warped_blend(_sample_rows(l_clip, wi, toward), l_clip, disp_loc, key_loc["sus"], seg_idx, w, segs,
+                        ends_of)
+    # The feet: the bones below the ankle by their local rotations (both feet's toes at once), the ankle
+    # bone by its orientation (which the legs' IK keeps), set after the blended pose's forward
+    # kinematics (one batch with the key poses', which the ankles' tracks need).
+    toes = [skel.index(n) for s in SIDES for n in model.role_map.get(f"toe_{s}") or []]
+    toe_steps = [steps[s] for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []]
+    q_t = _foot_track(seg_idx, w, segs, ends_of, q_clip[:, toes], {n: q[toes] for n, q in key_rot.items()},
+                      key_index, rotations=True)
+    rot[:, toes] = _follow_steps(q_t, q_clip[:, toes], key_rot["sus"][toes], toe_steps, w_ret, k_sus, True)
+    both = [PoseChannels(frames.copy(), loc, _unit_quaternions(rot), clip.scale[sel].copy())]
+    both += [key_pose[n] for n in names]
+    all_world = world_matrices(skel, PoseChannels(*(np.concatenate([getattr(p, a)[:len(p) if i == 0 else 1]
+                                                                    for i, p in enumerate(both)])
+                                                    for a in ("frames", "location", "rotation", "scale"))))
+    blended, bworld = both[0], all_world[:k]
+    key_world = {n: all_world[k + i] for i, n in enumerate(names)}
     obj = skel.object_matrix
     obj_inv = affine_inverse(obj)
-    for s in SIDES:
-        b = skel.index(model.role_map[f"ankle_{s}"][0])
-        moc_q = _arm_rotations(obj_inv, win_world[:, b])
-        keys_q = {n: _arm_rotations(obj_inv, wm[None, b])[0] for n, wm in key_world.items()}
-        qa = _foot_track(seg_idx, w, segs, ends_of, moc_q, keys_q, key_index, rotations=True)
-        qa = _follow_steps(qa, moc_q, keys_q["sus"], steps[s], w_ret, k_sus, True)
-        _orient_subtree(bworld, skel, b, quaternions_to_matrices(qa), obj, obj_inv)
+    ankles = [skel.index(model.role_map[f"ankle_{s}"][0]) for s in SIDES]
+    q_a = _arm_rotations(obj_inv, np.concatenate([win_world[:, ankles], all_world[k:, ankles]]))
+    moc_a = q_a[:k]
+    keys_a = {n: q_a[k + i] for i, n in enumerate(names)}
+    q_a = _foot_track(seg_idx, w, segs, ends_of, moc_a, keys_a, key_index, rotations=True)
+    q_a = _follow_steps(q_a, moc_a, keys_a["sus"], [steps[s] for s in SIDES], w_ret, k_sus, True)
+    _orient_subtree(bworld, skel, ankles, quaternions_to_matrices(q_a), obj, obj_inv)
 
     # ---- 2. The points of the blended pose, of the mocap and of the keys.
     rig = PointRig(skel, model.role_map, bworld, model.point_rig_attachments(bworld[0]))
-    rig.frame_positions[:] = _frame_points(rig, model, bworld)   # attached points ride their bones
+    layout = _point_layout(rig, model)
+    rig.frame_positions[:] = _frame_points(layout, bworld)   # attached points ride their bones
     rig.positions = rig.frame_positions[0]
     bpts = rig.frame_positions
-    moc_pts = _frame_points(rig, model, win_world)
-    # The mocap keys are the mocap at the (fractional) recognition and return times.
-    before = _frame_points(rig, model, world[max(sel[0] - 1, 0)][None])[0]
+    moc_pts = _frame_points(layout, win_world)
+    # The mocap keys are the mocap at the (fractional) recognition and return times; the frame before
+    # the window and the key poses' points in one batch.
+    singles = _frame_points(layout, np.stack([world[max(sel[0] - 1, 0)]] + [key_world[n] for n in names]))
+    before = singles[0]
     f_rec = float(np.clip(t.recognize - frames[0] + 1.0, 0.0, 1.0))     # 1: on the window's first frame
     f_ret = float(np.interp(t.ret, frames, np.arange(k)))
     key_pts = {"rec": before + f_rec * (moc_pts[0] - before), "ret": _sample(moc_pts, np.array([f_ret]))[0]}
-    key_pts.update({n: _frame_points(rig, model, wm[None])[0] for n, wm in key_world.items()})
+    key_pts.update({n: singles[1 + i] for i, n in enumerate(names)})
     weights = com_weights(rig, model)
     fidx = foot_point_indices(rig)
     after = frames > t.ret + 1e-9                 # a whole frame after a fractional return: the mocap
@@ -701,14 +986,15 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
 
     # Blended paths: every point displaced from the mocap toward the keys as the pose is (the body's
     # root and COM_des); the ankles as the feet are; straight lines between the keys for the wrists.
-    disp_pts = {n: key_pts[n] - _sample(moc_pts, base[n])[0] for n in base}
-    paths = _warped_blend(_sample(moc_pts, wi), moc_pts, disp_pts, key_pts["sus"], seg_idx, w, segs, ends_of)
-    ankle_t = {}
-    for s in SIDES:
-        a = rig.role_point(f"ankle_{s}")
-        pa = _foot_track(seg_idx, w, segs, ends_of, moc_pts[:, a], {n: p[a] for n, p in key_pts.items()},
-                         key_index)
-        ankle_t[s] = _follow_steps(pa, moc_pts[:, a], key_pts["sus"][a], steps[s], w_ret, k_sus)
+    p_keys = _sample(moc_pts, at_keys)
+    disp_pts = {n: key_pts[n] - p_keys[i] for i, n in enumerate(names)}
+    paths = _warped_blend(_sample_rows(moc_pts, wi, toward), moc_pts, disp_pts, key_pts["sus"], seg_idx, w,
+                          segs, ends_of)
+    a_pts = [rig.role_point(f"ankle_{s}") for s in SIDES]
+    pa = _foot_track(seg_idx, w, segs, ends_of, moc_pts[:, a_pts], {n: p[a_pts] for n, p in key_pts.items()},
+                     key_index)
+    pa = _follow_steps(pa, moc_pts[:, a_pts], key_pts["sus"][a_pts], [steps[s] for s in SIDES], w_ret, k_sus)
+    ankle_t = {s: pa[:, j] for j, s in enumerate(SIDES)}
     # Root at the support foot: translate the body so its support ankle follows its blended path (the
     # body's path, not a stepping foot's); while the mocap has that foot in the air after the impact the
     # root passes (eased) to the other foot.
@@ -717,49 +1003,58 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     for s, a_w in ((support, alpha), (other, 1.0 - alpha)):
         a_pt = rig.role_point(f"ankle_{s}")
         root_shift += a_w[:, None] * (paths[:, a_pt] - bpts[:, a_pt])
-    wrist_t = {}
-    for s in SIDES:
-        p = rig.role_point(f"wrist_{s}")
-        starts = np.stack([key_pts[n][p] for n in ends_of[:-1]])[seg_idx]
-        ends = np.stack([key_pts[n][p] for n in ends_of[1:]])[seg_idx]
-        wrist_t[s] = np.where(after[:, None], moc_pts[:, p], starts + w[:, None] * (ends - starts))
+    w_pts = [rig.role_point(f"wrist_{s}") for s in SIDES]
+    starts = np.stack([key_pts[n][w_pts] for n in ends_of[:-1]])[seg_idx]
+    ends = np.stack([key_pts[n][w_pts] for n in ends_of[1:]])[seg_idx]
+    # Each hand on its straight line, paced by the arm's turn where the line passes close to the shoulder.
+    shoulders = bpts[:, [rig.role_point(f"shoulder_{s}") for s in SIDES]] + root_shift[:, None]
+    pace = _hand_pace(shoulders, starts, ends, seg_idx, w, np.array([rig.arm_lengths[s] for s in SIDES]))
+    wrists = np.where(after[:, None, None], moc_pts[:, w_pts], starts + pace[..., None] * (ends - starts))
+    wrist_t = {s: wrists[:, j] for j, s in enumerate(SIDES)}
 
     # ---- 3. The limbs' swivels: the blended limb's, turned onto the new root-end axis (chain_pole),
     # falling back on the keys' mid-joint directions (slerped) where the blended limb is straight.
     chains = {"arm": ("shoulder", "elbow", "wrist"), "leg": ("hip", "knee", "ankle")}
-    targets = {"arm": wrist_t, "leg": ankle_t}
     # Legs never snap straight: near full stretch the body is let down a little, except on and near
     # (within EDGE_S) the keys whose legs are the mocap's own (recognition, startle, return).
     mocap_keys = [frames[0], frames[-1]] + ([startle_frame] if i_s is not None else [])
     away = np.min(np.abs(frames[:, None] - np.array(mocap_keys)[None]), axis=1)
     soft = ease(away / (EDGE_S * fps))
-    hips = {s: bpts[:, rig.role_point(f"hip_{s}")] for s in SIDES}
-    leg_len = {s: sum(rig.leg_lengths[s]) for s in SIDES}
+    hips = bpts[:, [rig.role_point(f"hip_{s}") for s in SIDES]]                 # (W, 2, 3), both legs
+    ankles_t = np.stack([ankle_t[s] for s in SIDES], axis=1)
+    leg_len = np.array([sum(rig.leg_lengths[s]) for s in SIDES])
 
     def offset(shift_xy: np.ndarray) -> np.ndarray:
         off = root_shift.copy()
         off[:, :2] += shift_xy
-        drop = np.zeros(k)
-        for s in SIDES:
-            drop = np.maximum(drop, _soft_reach_drop(hips[s] + off, ankle_t[s], leg_len[s]))
+        drop = np.maximum(_soft_reach_drop(hips + off[:, None] - ankles_t, leg_len).max(axis=1), 0.0)
         off[:, 2] -= drop * soft
         return off
 
     off0 = offset(np.zeros((k, 2)))
-    poles: dict[str, dict[str, np.ndarray]] = {c: {} for c in chains}
-    for c, joints in chains.items():
-        for s in SIDES:
-            ids = [rig.role_point(f"{j}_{s}") for j in joints]
-            root, mid, end = (bpts[:, i] for i in ids)
-            back = _key_mid_dirs(key_pts, ids, ends_of, seg_idx, w)
-            back[after] = _mid_dirs(*(moc_pts[after, i] for i in ids))
-            length = (rig.arm_lengths if c == "arm" else rig.leg_lengths)[s][0]
-            poles[c][s] = chain_pole(root, mid, end, root + off0, targets[c][s], back, length)
-            if c == "arm":
-                # Where the hand passes close to the shoulder the shoulder-wrist axis whips round: the
-                # elbow leans toward the normal of the sweep, where it can stay while the axis turns.
-                sweep = _sweep_swivel(root + off0, wrist_t[s], seg_idx, w, sum(rig.arm_lengths[s]))
-                poles[c][s] = _lean_elbow(poles[c][s], unit(wrist_t[s] - (root + off0)), sweep)
+    # All four chains at once (arm l, arm r, leg l, leg r), frame by frame: (W * 4, 3) rows.
+    ids = np.array([[rig.role_point(f"{j}_{s}") for j in joints]
+                    for joints in chains.values() for s in SIDES])
+    nc = len(ids)
+    root, mid, end = (bpts[:, ids[:, j]].reshape(-1, 3) for j in range(3))
+    back = _key_mid_dirs(key_pts, ids, ends_of, seg_idx, w)              # (W, 4, 3)
+    if after.any():
+        moc_after = moc_pts[after]
+        back[after] = _mid_dirs(*(moc_after[:, ids[:, j]].reshape(-1, 3)
+                                  for j in range(3))).reshape(-1, nc, 3)
+    upper = np.array([(rig.arm_lengths if c == "arm" else rig.leg_lengths)[s][0]
+                      for c in chains for s in SIDES])
+    moved_root = root + np.repeat(off0, nc, axis=0)
+    tgt = np.stack([wrist_t[s] for s in SIDES] + [ankle_t[s] for s in SIDES], axis=1).reshape(-1, 3)
+    pole = chain_pole(root, mid, end, moved_root, tgt, back.reshape(-1, 3), np.tile(upper, k)[:, None])
+    pole, moved_root = pole.reshape(k, nc, 3), moved_root.reshape(k, nc, 3)
+    # Where the hands pass close to the shoulders the shoulder-wrist axes whip round: the elbows lean
+    # toward the normal of the sweep, where they can stay while the axes turn.
+    arms = [list(chains).index("arm") * len(SIDES) + j for j in range(len(SIDES))]
+    sweep = _sweep_swivel(moved_root[:, arms], wrists, seg_idx, w,
+                          np.array([sum(rig.arm_lengths[s]) for s in SIDES]))
+    pole[:, arms] = _lean_elbow(pole[:, arms], unit(wrists - moved_root[:, arms]), sweep)
+    poles = {c: {s: pole[:, i * len(SIDES) + j] for j, s in enumerate(SIDES)} for i, c in enumerate(chains)}
     no_swivel = {s: np.zeros(k) for s in SIDES}
 
     def evaluate(shift_xy: np.ndarray, points_only: bool = False):
@@ -776,13 +1071,13 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     state = evaluate(np.zeros((k, 2)), points_only=True)
     des = np.einsum("n,knj->kj", weights, paths)
     max_h = CONTACT_HEIGHT_M / mpu
-    polys = _polygons({s: state.points[:, fidx[s]] for s in SIDES}, ground, max_h)
+    polys, n_poly = _polygons({s: state.points[:, fidx[s]] for s in SIDES}, ground, max_h)
     clamp_until = min([st.a0 + 1 for st in steps.values() if st is not None], default=k)
-    margin = polygon_margins(des[:, :2], polys)
+    margin = padded_margins(des[:, :2], polys, n_poly)
     corr = np.zeros((k, 2))
     for f in np.flatnonzero(~(margin >= SYNTH_MARGIN_M / mpu)):
-        if len(polys[f]) >= 3 and f < clamp_until:
-            corr[f] = clamp_into_polygon(des[f, :2], polys[f], SYNTH_MARGIN_M / mpu) - des[f, :2]
+        if n_poly[f] >= 3 and f < clamp_until:
+            corr[f] = clamp_into_polygon(des[f, :2], polys[f, :n_poly[f]], SYNTH_MARGIN_M / mpu) - des[f, :2]
     corr = _spread(corr, max(1, int(round(SPREAD_S * fps))))
     keyed = (kinds == "hold") | (np.arange(k) == k_sus)
     if i_s is not None:
@@ -817,8 +1112,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
         iterations += 1
     if iterations == 0:
         state = evaluate(shift)      # the first state was evaluated for its points only
-    for s in SIDES:
-        _even_forearm_twist(rig, state, s, seg_idx, w)
+    _even_forearm_twist(rig, state, seg_idx, w)
     # A foot the mocap lifts for good (no landing before the return) hangs from its leg as the blend has
     # it while the mocap has it in the air: it turns with the re-solved shin.
     hung = np.zeros(k, bool)
@@ -829,22 +1123,39 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     com = np.einsum("n,knj->kj", weights, state.points)
     pose = rig.to_channels(state, blended, i=None)
     feet_pts = {s: state.points[:, fidx[s]] for s in SIDES}
-    if hung.any():
-        redo = _polygons({s: p[hung] for s, p in feet_pts.items()}, ground, max_h)
-        for f, poly in zip(np.flatnonzero(hung), redo, strict=True):
-            polys[f] = poly
-    margins = polygon_margins(com[:, :2], polys) * mpu
+    if hung.any():       # the hung feet's frames: their polygons again
+        redo, n_redo = _polygons({s: p[hung] for s, p in feet_pts.items()}, ground, max_h)
+        polys, n_poly = _merge_polygons(polys, n_poly, hung, redo, n_redo)
+    margins = padded_margins(com[:, :2], polys, n_poly) * mpu
     return Synthesis(frames=frames, pose=pose, timing=t, support_side=support, key_frames=key_frames,
                      com=com, com_des=des, margin_m=margins, feet=feet_pts,
                      stats={"balance_shift_max_m": float(np.abs(shift).max() * mpu),
                             "balance_iterations": float(iterations)})
 
 
-def _polygons(feet: dict[str, np.ndarray], ground: float, max_height: float) -> list[np.ndarray]:
-    """Each frame's support polygon (N, 2) of the foot points (side -> (F, K, 3)) low enough (Section IV)."""
+def _polygons(feet: dict[str, np.ndarray], ground: float, max_height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's support polygon of the foot points (side -> (F, K, 3)) low enough (Section IV), as
+    :func:`.contact.support_polygons` gives them: (F, N, 2) padded, and (F,) vertex counts."""
     low = {s: (p[..., 2].min(axis=1) - ground) < max_height for s, p in feet.items()}
-    n = len(next(iter(feet.values())))
-    return [support_polygon(feet, low, f, ground=ground, max_height=max_height) for f in range(n)]
+    return support_polygons(feet, low, ground=ground, max_height=max_height)
+
+
+def _merge_polygons(polys: np.ndarray, counts: np.ndarray, rows: np.ndarray, new: np.ndarray,
+                    new_counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Padded polygons (F, N, 2) and counts (F,) with the frames ``rows`` (F,) bool replaced by ``new``."""
+    width = max(polys.shape[1], new.shape[1])
+    out = np.empty((len(polys), width, 2))
+    out[:, :polys.shape[1]] = polys
+    if width > polys.shape[1]:
+        out[:, polys.shape[1]:] = polys[:, -1:] if polys.shape[1] else 0.0
+    sub = np.empty((len(new), width, 2))
+    sub[:, :new.shape[1]] = new
+    if width > new.shape[1]:
+        sub[:, new.shape[1]:] = new[:, -1:] if new.shape[1] else 0.0
+    out[rows] = sub
+    counts = counts.copy()
+    counts[rows] = new_counts
+    return out, counts
 
 
 def _mid_dirs(root: np.ndarray, mid: np.ndarray, end: np.ndarray) -> np.ndarray:
@@ -854,13 +1165,17 @@ def _mid_dirs(root: np.ndarray, mid: np.ndarray, end: np.ndarray) -> np.ndarray:
     return unit(rel - np.sum(rel * axis, axis=1, keepdims=True) * axis)
 
 
-def _key_mid_dirs(key_pts: dict[str, np.ndarray], ids: list[int], ends_of: list[str], seg_idx: np.ndarray,
+def _key_mid_dirs(key_pts: dict[str, np.ndarray], ids: np.ndarray, ends_of: list[str], seg_idx: np.ndarray,
                   w: np.ndarray) -> np.ndarray:
-    """(W, 3) the keys' mid-joint directions of a chain (point indices ``ids``), slerped along the blend."""
-    dirs = {n: _mid_dirs(*(p[None, i] for i in ids))[0] for n, p in key_pts.items()}
-    st = np.stack([dirs[n] for n in ends_of[:-1]])
-    en = np.stack([dirs[n] for n in ends_of[1:]])
-    return _slerp_dirs(st[seg_idx], en[seg_idx], w)
+    """(W, C, 3) the keys' mid-joint directions of chains (point indices ``ids`` (C, 3): root, mid, end),
+    slerped along the blend."""
+    names = list(key_pts)
+    pts = np.stack([key_pts[n] for n in names])                         # (N_keys, points, 3)
+    c = len(ids)
+    dirs = _mid_dirs(*(pts[:, ids[:, j]].reshape(-1, 3) for j in range(3))).reshape(len(names), c, 3)
+    st = dirs[[names.index(n) for n in ends_of[:-1]]][seg_idx]
+    en = dirs[[names.index(n) for n in ends_of[1:]]][seg_idx]
+    return _slerp_dirs(st.reshape(-1, 3), en.reshape(-1, 3), np.repeat(w, c)).reshape(-1, c, 3)
 
 
 def _local(frames: np.ndarray, clip_index: int, frames_all: np.ndarray) -> int:
@@ -868,16 +1183,44 @@ def _local(frames: np.ndarray, clip_index: int, frames_all: np.ndarray) -> int:
     return int(np.clip(np.argmin(np.abs(frames - frames_all[clip_index])), 0, len(frames) - 1))
 
 
-def _frame_points(rig: PointRig, model: RigModel, world: np.ndarray) -> np.ndarray:
-    """(F, N, 3) the points of ``rig`` (joints, attached and foot points) on poses ``world`` (F, B, 4, 4)."""
-    out = np.empty((len(world), len(rig.names), 3))
-    for name, i in rig.index.items():
-        if name.startswith("head:"):
-            out[:, i] = world[:, rig.skel.index(name[5:]), :3, 3]
-    for name, p in model.attached_points(world).items():
-        out[:, rig.index[name]] = p
-    for s, geo in model.feet.items():
-        fp = geo.world(world)
-        for j, n in enumerate(geo.names):
-            out[:, rig.index[f"foot_{s}:{n}"]] = fp[:, j]
+@dataclass
+class _Layout:
+    """Where the points of a :class:`.pose.PointRig` come from: joints (``heads``) at the heads of
+    ``head_bones``; the model's attached points (``att``) and the feet's contact points (``feet``)
+    at offsets in the frames of the bones that carry them."""
+
+    n: int
+    heads: np.ndarray
+    head_bones: np.ndarray
+    att: np.ndarray
+    att_bones: np.ndarray
+    att_offsets: np.ndarray      # (A, 3, 1)
+    feet: np.ndarray
+    feet_bones: np.ndarray
+    feet_offsets: np.ndarray     # (K, 3)
+
+
+def _point_layout(rig: PointRig, model: RigModel) -> _Layout:
+    """The :class:`_Layout` of the points of ``rig`` (joints, attached and foot points)."""
+    heads = [(i, rig.skel.index(name[5:])) for name, i in rig.index.items() if name.startswith("head:")]
+    att = [(rig.index[name], b, off) for name, (b, off) in model.attachments.items()]
+    feet = [(rig.index[f"foot_{s}:{nm}"], geo.bones[j], geo.offsets[j])
+            for s, geo in model.feet.items() for j, nm in enumerate(geo.names)]
+
+    def col(rows: list, j: int, dtype=int) -> np.ndarray:
+        return np.array([r[j] for r in rows], dtype)
+
+    return _Layout(len(rig.names), col(heads, 0), col(heads, 1), col(att, 0), col(att, 1),
+                   col(att, 2, float).reshape(-1, 3, 1), col(feet, 0), col(feet, 1),
+                   col(feet, 2, float).reshape(-1, 3))
+
+
+def _frame_points(layout: _Layout, world: np.ndarray) -> np.ndarray:
+    """(F, N, 3) the points of a rig laid out as ``layout`` on poses ``world`` (F, B, 4, 4)."""
+    out = np.empty((len(world), layout.n, 3))
+    out[:, layout.heads] = world[..., :3, 3][:, layout.head_bones]
+    m = world[:, layout.att_bones, :3]
+    out[:, layout.att] = (m[..., :3] @ layout.att_offsets)[..., 0] + m[..., 3]
+    m = world[:, layout.feet_bones, :3]
+    out[:, layout.feet] = np.einsum("fkij,kj->fki", m[..., :3], layout.feet_offsets) + m[..., 3]
     return out
