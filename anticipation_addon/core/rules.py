@@ -250,6 +250,10 @@ class BlockLine:
     metres_per_unit: float
 
 
+#: Block's wrists keep at least the elbow's reach from the shoulder, blended in over this distance (m).
+MIN_REACH_SOFT_M: float = 0.03
+
+
 def elbow_min_reach(upper: float, lower: float) -> float:
     """The closest a wrist comes to its shoulder with the elbow at Table I's flexion limit (150 deg): the
     third side of the arm's triangle, whose angle at the elbow is then 180 - 150 = 30 deg."""
@@ -351,10 +355,15 @@ def block_arrays(line: BlockLine, reach: np.ndarray, swivel: np.ndarray, shoulde
     if min_reach is not None:
         # Within min_reach of the shoulder the elbow would fold past Table I's 150 deg: such a wrist
         # moves out along its line to where the arm can hold it (toward the threat, still in front).
+        # A smooth maximum (a quadratic blend within MIN_REACH_SOFT_M either side of the limit, exact
+        # beyond it), so that Eq. (1) has no kink there for the balance search; never nearer than the limit.
         disc = bc + np.asarray(min_reach, float)[:, None] ** 2
         root = np.sqrt(np.maximum(disc, 0.0))
-        inside = (disc > 0.0) & (dist > -b - root) & (dist < -b + root)
-        dist = np.where(inside, -b + root, dist)
+        near_root, far_root = -b - root, -b + root
+        width = MIN_REACH_SOFT_M / mpu
+        t = np.clip(dist - far_root + width, 0.0, 2.0 * width)
+        soft = np.where(dist >= far_root + width, dist, far_root + t * t / (4.0 * width))
+        dist = np.where((disc > 0.0) & (dist > near_root), soft, dist)
     return line.lines[:, None, :] + dist[..., None] * u, swivels, active
 
 
