@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
+from ..core.caches import remember
 from ..core.fk import world_matrices
 from ..core.rig import RigModel, Support
 from ..core.roles import LABELS, ROLES, RoleMap
@@ -136,11 +137,8 @@ def analyse_reusing(obj: bpy.types.Object, scene: bpy.types.Scene, action: bpy.t
         data = dataclasses.replace(hit.analysis.data, action=action)
         return dataclasses.replace(hit.analysis, obj=obj, data=data), True
     analysis = _measure(obj, skel, role_map, action_data(action, sampled, skel, scene))
-    _SOURCES.pop(key, None)
-    while len(_SOURCES) >= _SOURCES_MAX:
-        _SOURCES.pop(next(iter(_SOURCES)))
-    _SOURCES[key] = _Reading(pointers=pointers, skel=skel, role_map=role_map, settings=settings, fps=fps,
-                             sampled=sampled, analysis=analysis)
+    remember(_SOURCES, key, _Reading(pointers=pointers, skel=skel, role_map=role_map, settings=settings,
+                                     fps=fps, sampled=sampled, analysis=analysis), _SOURCES_MAX)
     return analysis, False
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import body, rules
 from .balance import PELVIS_SCALE_M, BalanceResult, Targets, balance, rule_residuals
+from .caches import remember
 from .contact import HEIGHT_TOL_M, support_margin, support_polygon
 from .fk import world_matrices
 from .frame import character_frame
@@ -73,15 +74,12 @@ def point_rig(model: RigModel, world: np.ndarray) -> PointRig:
     world = np.ascontiguousarray(world, float)
     cache = model.__dict__.setdefault("_point_rigs", {})
     key = world.tobytes()
-    rig = cache.pop(key, None)
+    rig = cache.get(key)
     if rig is None:
         rig = PointRig(model.skeleton, model.role_map, world, model.point_rig_attachments(world))
         for arr in (rig.frame_positions, rig.worlds):
             arr.flags.writeable = False
-        while len(cache) >= POINT_RIG_CACHE:
-            cache.pop(next(iter(cache)))
-    cache[key] = rig   # most recent last
-    return rig
+    return remember(cache, key, rig, POINT_RIG_CACHE)   # most recent last
 
 
 def foot_point_indices(rig: PointRig) -> dict[str, np.ndarray]:
@@ -191,13 +189,10 @@ def _shrunk_polygon(poly: np.ndarray, margin: float) -> tuple[np.ndarray, np.nda
     verts = verts[ok] / det[ok, None]
     if len(verts) < 3 or not np.all(verts @ n_in.T >= off[None] - 1e-9 * max(1.0, np.abs(off).max())):
         verts = None    # the margin swallows the polygon
-    while len(_SHRUNK) >= 64:
-        _SHRUNK.pop(next(iter(_SHRUNK)))
     for a in (n_in, off, verts):
         if a is not None:
             a.flags.writeable = False
-    _SHRUNK[key] = (n_in, off, verts)
-    return n_in, off, verts
+    return remember(_SHRUNK, key, (n_in, off, verts), 64)
 
 
 def clamp_into_polygon(p: np.ndarray, poly: np.ndarray, margin: float) -> np.ndarray:

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .caches import remember
 from .rotations import matrices_to_quaternions, quaternions_to_matrices
 from .skeleton import PoseChannels, Skeleton, contents_key
 from .vec import affine_inverse, det3, inverse3
@@ -358,14 +359,11 @@ def _scratch(n_bones: int, n_frames: int) -> tuple[np.ndarray, np.ndarray, np.nd
     (4, B, F), features (14, B, F), and matrices (B, F, 4, 4), each of exactly that size (a view of a
     larger array would change BLAS's rounding)."""
     key = (n_bones, n_frames)
-    hit = _SCRATCH.pop(key, None)
+    hit = _SCRATCH.get(key)
     if hit is None:
-        while len(_SCRATCH) >= _SCRATCH_MAX:
-            _SCRATCH.pop(next(iter(_SCRATCH)))
         hit = (np.empty((4, n_bones, n_frames)), np.empty((14, n_bones, n_frames)),
                np.empty((n_bones, n_frames, 4, 4)))
-    _SCRATCH[key] = hit   # the most recently used last
-    return hit
+    return remember(_SCRATCH, key, hit, _SCRATCH_MAX)   # the most recently used last
 
 
 _PLANS: dict[int, tuple[weakref.ref, np.ndarray, _Plan]] = {}   # id(skel) -> (skel, its rest, plan)
@@ -384,10 +382,7 @@ def _plan(skel: Skeleton) -> _Plan:
     contents = contents_key(skel)
     plan = _PLANS_BY_CONTENTS.get(contents)
     if plan is None:
-        plan = _Plan(skel)
-        while len(_PLANS_BY_CONTENTS) >= _PLANS_BY_CONTENTS_MAX:
-            _PLANS_BY_CONTENTS.pop(next(iter(_PLANS_BY_CONTENTS)))
-        _PLANS_BY_CONTENTS[contents] = plan
+        plan = remember(_PLANS_BY_CONTENTS, contents, _Plan(skel), _PLANS_BY_CONTENTS_MAX)
     _PLANS[key] = (weakref.ref(skel, lambda _ref, k=key: _PLANS.pop(k, None)), skel.rest, plan)
     return plan
 

@@ -61,6 +61,7 @@ import re
 
 import numpy as np
 
+from .caches import remember
 from .roles import REQUIRED, ROLE_PARENT, ROLES, RoleMap
 from .skeleton import Skeleton, contents_key
 
@@ -460,10 +461,7 @@ def auto_map(skel: Skeleton) -> RoleMap:
     key = contents_key(skel)
     hit = _AUTO_MAPS.get(key)
     if hit is None:
-        hit = _auto_map(skel)
-        while len(_AUTO_MAPS) >= _AUTO_MAPS_MAX:
-            _AUTO_MAPS.pop(next(iter(_AUTO_MAPS)))
-        _AUTO_MAPS[key] = hit
+        hit = remember(_AUTO_MAPS, key, _auto_map(skel), _AUTO_MAPS_MAX)
     return {role: list(bones) for role, bones in hit.items()}
 
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from . import rules
 from .balance import PELVIS_SCALE_M
+from .caches import remember
 from .ik import DEFAULT_POLE, two_bone_ik
 from .pose import CROSS_ROWS, SIDES, PointRig, PoseState, shortest_arc
 from .rules import Controls
@@ -394,9 +395,7 @@ class RuleRig:
             # Keep the first candidate's group transforms: the search's answer is one of the centres
             # it evaluated, and :meth:`state` then needs no evaluation of its own.
             m0 = self._group_rotations(d[:1], a1[:nc], a2[:nc], 1, nc, up, lo)
-            self._rows[x[0].tobytes()] = (o[:1].copy(), m0)
-            while len(self._rows) > 16:
-                self._rows.pop(next(iter(self._rows)))
+            remember(self._rows, x[0].tobytes(), (o[:1].copy(), m0), 16)
         out = RulePose(com=com, wrists={s: end3[:, j] for j, s in enumerate(arms)},
                        torso=d[:, self.torso_groups], pelvis_z=p["pelvis"][:, 2],
                        feet=end3[:, na:] - self.ankles0[None], feet_count=self.foot_count,
