@@ -15,7 +15,7 @@ from ..core.caches import remember
 from ..core.fk import world_matrices
 from ..core.rig import RigModel, Support
 from ..core.roles import LABELS, ROLES, RoleMap
-from ..core.skeleton import Skeleton
+from ..core.skeleton import Skeleton, contents_key
 from .action_io import SampledChannels
 from .armature import skeleton_from_armature
 from .rig import (
@@ -103,17 +103,6 @@ _SOURCES: dict[tuple[int, int], _Reading] = {}
 _SOURCES_MAX = 4
 
 
-def _same_skeleton(a: Skeleton, b: Skeleton) -> bool:
-    for f in dataclasses.fields(Skeleton):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-            if not np.array_equal(x, y):
-                return False
-        elif x != y:
-            return False
-    return True
-
-
 def analyse_reusing(obj: bpy.types.Object, scene: bpy.types.Scene, action: bpy.types.Action | None = None,
                     unkeyed: str | None = None) -> tuple[Analysis, bool]:
     """(:func:`analyse` of ``obj``'s whole ``action``, whether it was reused): the bake's read.
@@ -132,7 +121,8 @@ def analyse_reusing(obj: bpy.types.Object, scene: bpy.types.Scene, action: bpy.t
     pointers = (obj.as_pointer(), action.as_pointer())
     hit = _SOURCES.get(key)
     if (hit is not None and hit.pointers == pointers and hit.settings == settings and hit.fps == fps
-            and hit.role_map == role_map and _same_skeleton(hit.skel, skel) and hit.sampled.same(sampled)):
+            and hit.role_map == role_map and contents_key(hit.skel) == contents_key(skel)
+            and hit.sampled.same(sampled)):
         # The same data, seen through this call's Python objects (an undo or a file load makes new ones).
         data = dataclasses.replace(hit.analysis.data, action=action)
         return dataclasses.replace(hit.analysis, obj=obj, data=data), True

@@ -29,7 +29,7 @@ from .balance import PELVIS_SCALE_M, BalanceResult, Targets, balance, rule_resid
 from .caches import remember
 from .contact import HEIGHT_TOL_M, support_margin, support_polygon
 from .fk import world_matrices
-from .frame import character_frame
+from .frame import FRAME_CUES, character_frame
 from .pose import SIDES, PointRig, PoseState, rotvec_matrices
 from .rig import RigModel
 from .rulerig import RuleRig
@@ -278,10 +278,6 @@ def inside_body(model: RigModel, world: np.ndarray, point: np.ndarray) -> str | 
     return None
 
 
-#: The points :func:`.frame.character_frame` uses.
-_FRAME_CUES = ("hip_l", "hip_r", "shoulder_l", "shoulder_r", "ankle_l", "ankle_r", "toe_tip_l", "toe_tip_r")
-
-
 def threat_setup(threat: Threat, model: RigModel, rig: PointRig) -> ThreatSetup:
     """The rules' view of ``threat`` on the frame of ``rig`` (the origination pose)."""
     mpu = model.metres_per_unit
@@ -289,7 +285,7 @@ def threat_setup(threat: Threat, model: RigModel, rig: PointRig) -> ThreatSetup:
     if frame is None:
         # The cues character_frame reads, as points_dict would give them (roles, then attached points).
         cues = {}
-        for k in _FRAME_CUES:
+        for k in FRAME_CUES:
             if k in rig.role_map:
                 cues[k] = rig.positions[rig.role_point(k)][None]
             if k in rig.index:

@@ -385,8 +385,3 @@ def support_margins(com_xy: np.ndarray, foot_pts: dict[str, np.ndarray], planted
     """
     com_xy = np.asarray(com_xy, float)[:, :2]
     return padded_margins(com_xy, *support_polygons(foot_pts, planted, ground, max_height, len(com_xy)))
-
-
-def polygon_margins(xy: np.ndarray, polys: list[np.ndarray]) -> np.ndarray:
-    """(F,) :func:`support_margin` of points (F, 2) to one CCW polygon per frame (NaN where it is empty)."""
-    return _margins(np.asarray(xy, float)[:, :2], *_pad_polygons(polys))

@@ -44,6 +44,11 @@ def left_of(forward: np.ndarray) -> np.ndarray:
     return np.cross(UP, forward)
 
 
+#: The points :func:`character_frame` reads (``hip_l``/``hip_r`` required, the others when present).
+FRAME_CUES: tuple[str, ...] = ("hip_l", "hip_r", "shoulder_l", "shoulder_r", "ankle_l", "ankle_r",
+                               "toe_tip_l", "toe_tip_r")
+
+
 def character_frame(points: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Facing (X) and left (Y) unit vectors (F, 3), horizontal, on every frame (Section III-B).
 

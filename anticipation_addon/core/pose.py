@@ -463,12 +463,12 @@ class PointRig:
             obj_inv = affine_inverse(obj)
             gram = obj[:3, :3].T @ obj[:3, :3]
             bones = np.array(self.bones, int)
+            identity = bool(np.array_equal(obj, np.eye(4)))
+            old_rot = self.worlds[:, bones, :3, :3]
             fixed = self._to_channels_fixed = {
-                "obj3": obj[:3, :3], "obj_inv": obj_inv, "identity": bool(np.array_equal(obj, np.eye(4))),
+                "obj3": obj[:3, :3], "obj_inv": obj_inv, "identity": identity,
                 "uniform": bool(np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12)),
-                "bones": bones,
-                "old_arm": (self.worlds[:, bones, :3, :3] if np.array_equal(obj, np.eye(4))
-                            else obj_inv[:3, :3] @ self.worlds[:, bones, :3, :3]),
+                "bones": bones, "old_arm": old_rot if identity else obj_inv[:3, :3] @ old_rot,
                 "heads": np.array([self.head_point(b) for b in self.bones], int)}
         obj3, obj_inv, bones = fixed["obj3"], fixed["obj_inv"], fixed["bones"]
         rows = np.arange(len(state.points)) if i is None else np.array([i])
