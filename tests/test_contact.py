@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import CLIPS
+from conftest import CLIPS, import_clip
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_body import WALKS, clip, longest_run, walking_frames
@@ -320,3 +320,23 @@ def test_batched_support_polygons_of_random_feet():
     planted = {s: rng.random(400) < 0.7 for s in "lr"}
     _assert_same_polygons(feet, planted)
     _assert_same_polygons(feet, planted, -0.5, 0.8)
+
+
+@pytest.mark.parametrize("name", sorted(CLIPS))
+def test_support_from_the_feet_alone_is_the_whole_clips(name):
+    """An analysis measures the support from a ClipWorld, which chains only the feet's bones on every
+    frame: the floor, the planted frames, the contact points, the COM and the margins are those of the
+    whole clip's world matrices."""
+    from anticipation_addon.adapters.action_io import read_pose_channels
+    from anticipation_addon.core.fk import ClipWorld
+
+    c = clip(name)
+    pose, _ = read_pose_channels(import_clip(name))
+    full = c.model.support(c.world, c.fps)
+    lazy = c.model.support(ClipWorld(c.skel, pose), c.fps)
+    assert lazy.ground == pytest.approx(full.ground, abs=1e-9)
+    for s in "lr":
+        assert np.array_equal(lazy.planted[s], full.planted[s])
+        np.testing.assert_allclose(lazy.foot_points[s], full.foot_points[s], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(lazy.com, full.com, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(lazy.margin_m, full.margin_m, rtol=0, atol=1e-9)

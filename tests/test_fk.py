@@ -394,3 +394,44 @@ def test_a_skeleton_read_again_or_changed_gets_its_own_matrices():
     np.testing.assert_allclose(fk.world_matrices(loose, pose), _chained(loose, pose), rtol=0, atol=tol)
     assert np.abs(fk.world_matrices(loose, pose) - first).max() > 0.2
     np.testing.assert_allclose(fk.world_matrices(skel, pose), _chained(skel, pose), rtol=0, atol=tol)
+
+
+def test_clip_world_reads_each_frame_and_bone_as_the_whole_clips_forward_kinematics():
+    """ClipWorld (what an analysis holds: a bake reads a window of the clip and its feet) gives, however it
+    is indexed, the matrices that the whole clip's forward kinematics gives: single frames, slices, steps,
+    frame lists with bones, the feet's bones on every frame (only their chains computed), and the whole
+    array; on a real clip with every bone moved, and on a rig with every inheritance option."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    pose, _ = read_pose_channels(obj)
+    rng = np.random.default_rng(8)
+    pose.location[:] += rng.normal(scale=0.5, size=pose.location.shape)
+    whole = fk.world_matrices(skel, pose)
+    tol = 1e-12 * rest_height(skel)
+    w = fk.ClipWorld(skel, pose)
+    assert w.shape == whole.shape and len(w) == len(whole)
+    feet = [skel.index(n) for n in ("LeftAnkle", "LeftToe", "RightAnkle", "RightToe")]
+    np.testing.assert_allclose(w.of_bones(feet), whole[:, feet], rtol=0, atol=tol)
+    rows = np.array([700, 3, 512, 4])
+    for key in (0, len(whole) - 1, 417, slice(100, 240), slice(None, None, 16), rows, (rows, feet),
+                (slice(5, 9), 3, slice(None, 3), 3), -1):
+        np.testing.assert_allclose(w[key], whole[key], rtol=0, atol=tol, err_msg=str(key))
+    np.testing.assert_allclose(w[..., :3, 3], whole[..., :3, 3], rtol=0, atol=tol)
+    np.testing.assert_allclose(np.asarray(w), whole, rtol=0, atol=tol)
+    np.testing.assert_allclose(w.of_bones(feet), whole[:, feet], rtol=0, atol=tol)
+
+    rig = _build_rig(np.random.default_rng(9))
+    skel = skeleton_from_armature(rig)
+    poses = []
+    for _ in range(4):
+        _random_pose(rig, rng)
+        poses.append(_current_channels(rig, skel, 1.0))
+    pose = PoseChannels(np.arange(4.0), *(np.concatenate([getattr(p, a) for p in poses])
+                                          for a in ("location", "rotation", "scale")))
+    whole = fk.world_matrices(skel, pose)
+    tol = 1e-12 * rest_height(skel)
+    leaves = [i for i in range(len(skel)) if not skel.children(i)]
+    for bones in [[leaf] for leaf in leaves] + [leaves]:   # a single leaf: its chain alone is computed
+        ours = fk.ClipWorld(skel, pose).of_bones(bones)
+        np.testing.assert_allclose(ours, whole[:, bones], rtol=0, atol=tol)
+    np.testing.assert_allclose(fk.ClipWorld(skel, pose)[2], whole[2], rtol=0, atol=tol)

@@ -6,13 +6,14 @@ What ``python -m anticipation_addon rig`` prints and ``make demo`` shows (Sectio
 from __future__ import annotations
 
 import dataclasses
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import bpy
 import numpy as np
 
 from ..core.caches import remember
-from ..core.fk import world_matrices
+from ..core.fk import ClipWorld
 from ..core.rig import RigModel, Support
 from ..core.roles import LABELS, ROLES, RoleMap
 from ..core.skeleton import Skeleton, contents_key
@@ -39,7 +40,7 @@ class Analysis:
     obj: bpy.types.Object
     model: RigModel
     data: ActionData
-    world: np.ndarray      # (F, B, 4, 4)
+    world: ClipWorld       # (F, B, 4, 4) world matrices, computed where first read
     support: Support
     warnings: list[str]
 
@@ -72,7 +73,7 @@ def _sample(obj: bpy.types.Object, frames: np.ndarray | None, action: bpy.types.
 
 def _measure(obj: bpy.types.Object, skel: Skeleton, role_map: RoleMap, data: ActionData) -> Analysis:
     """World matrices, rig model and support of the channels read (Sections III-B and IV)."""
-    world = world_matrices(skel, data.pose)
+    world = ClipWorld(skel, data.pose)   # computed where read: a bake reads a window and the feet
     step = max(1, len(world) // 60)
     model = rig_model(obj, reference=world[::step], skel=skel, role_map=role_map)
     support = model.support(world, data.fps)
@@ -237,10 +238,35 @@ def _signature(obj: bpy.types.Object, scene: bpy.types.Scene) -> tuple:
             scene.render.fps, scene.render.fps_base)
 
 
+#: armature pointer -> the analysis :func:`using` holds for it (a caller that has just read it).
+_IN_USE: dict[int, Analysis] = {}
+
+
+@contextmanager
+def using(analysis: Analysis):
+    """Within, :func:`cached_analysis` of ``analysis.obj`` is ``analysis``: a caller that has just read
+    the armature's motion (the bake, whose checks ask the threat layer's hooks for the rig's scale and
+    floor) gives them that reading instead of a fingerprint of every F-Curve per question."""
+    key = analysis.obj.as_pointer()
+    before = _IN_USE.get(key)
+    _IN_USE[key] = analysis
+    try:
+        yield analysis
+    finally:
+        if before is None:
+            _IN_USE.pop(key, None)
+        else:
+            _IN_USE[key] = before
+
+
 def cached_analysis(obj: bpy.types.Object, scene: bpy.types.Scene) -> Analysis:
-    """:func:`analyse` of ``obj``, reused while its action, rig settings and transform are unchanged."""
+    """:func:`analyse` of ``obj``, reused while its action, rig settings and transform are unchanged
+    (or the analysis :func:`using` holds for it)."""
     from .preview import analysis_for, is_previewing  # here: the preview module imports this one
 
+    held = _IN_USE.get(obj.as_pointer())
+    if held is not None and held.obj == obj:
+        return held
     if is_previewing(obj):  # the active action is a pose preview: read the user's own action
         return analysis_for(obj, scene)
     source = _bake_source(obj)  # the active action is a bake result: read the motion it was baked from

@@ -50,7 +50,7 @@ from .. import compat
 from ..core.skeleton import PoseChannels
 from ..core.synthesis import Synthesis, synthesize
 from ..core.timing import Timing, TimingError, timing
-from .analysis import Analysis, analyse_reusing
+from .analysis import Analysis, analyse_reusing, using
 from .pose import PoseError, ThreatPoses, checked_threat, threat_poses
 from .rig import RigError, role_map_for, scene_fps
 from .threat import ThreatError, is_threat, scene_threats, target_armature
@@ -467,11 +467,12 @@ def bake_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene, physics: b
     try:
         with _StartleOverride(threat_obj, startle):
             try:
-                threat, _ = checked_threat(threat_obj, scene)
                 reused = analysis is not None and analysis.obj == arm and analysis.data.action == source
                 if not reused:
                     # Unkeyed channels at rest: after an earlier bake the pose bones hold its values.
                     analysis, reused = analyse_reusing(arm, scene, unkeyed="rest")
+                with using(analysis):   # the threat's checks read the rig's scale and floor from it
+                    threat, _ = checked_threat(threat_obj, scene)
             except (PoseError, RigError) as exc:
                 raise BakeError(str(exc)) from None
             t_read = time.perf_counter()
@@ -479,7 +480,8 @@ def bake_threat(threat_obj: bpy.types.Object, scene: bpy.types.Scene, physics: b
             tm = _timing_of(threat_obj, threat.ttc, use_startle, analysis.fps, float(frames[0]),
                             float(frames[-1]))
             try:
-                tp = threat_poses(threat_obj, scene, analysis)
+                with using(analysis):
+                    tp = threat_poses(threat_obj, scene, analysis)
             except PoseError as exc:
                 raise BakeError(str(exc)) from None
         t_poses = time.perf_counter()

@@ -59,7 +59,10 @@ class FootGeometry:
 
     def world(self, world: np.ndarray) -> np.ndarray:
         """(F, K, 3) world positions of the contact points from bone world matrices (F, B, 4, 4)."""
-        m = np.asarray(world, float)[:, self.bones]  # (F, K, 4, 4)
+        return self.at(np.asarray(world, float)[:, self.bones])
+
+    def at(self, m: np.ndarray) -> np.ndarray:
+        """(F, K, 3) world positions of the contact points from their bones' world matrices (F, K, 4, 4)."""
         return np.einsum("fkij,kj->fki", m[..., :3, :3], self.offsets) + m[..., :3, 3]
 
     @classmethod
@@ -74,13 +77,22 @@ class FootGeometry:
 
 
 def foot_points(world: np.ndarray, skel, feet: dict[str, FootGeometry]) -> dict[str, np.ndarray]:
-    """Side -> (F, K, 3) world contact points of each foot from bone world matrices (F, B, 4, 4)."""
-    world = np.asarray(world, float)
-    if world.ndim == 3:
-        world = world[None]
+    """Side -> (F, K, 3) world contact points of each foot from bone world matrices (F, B, 4, 4).
+
+    ``world`` may be a :class:`.fk.ClipWorld`: then only the feet's bones are chained, on every frame.
+    """
+    lazy = hasattr(world, "of_bones")
+    if not lazy:
+        world = np.asarray(world, float)
+        if world.ndim == 3:
+            world = world[None]
     if skel is not None and world.shape[1] != len(skel):
         raise ValueError(f"world matrices are for {world.shape[1]} bones, the skeleton has {len(skel)}")
-    return {s: g.world(world) for s, g in feet.items()}
+    if not lazy:
+        return {s: g.world(world) for s, g in feet.items()}
+    bones = np.unique(np.concatenate([g.bones for g in feet.values()]))
+    m = world.of_bones(bones)
+    return {s: g.at(m[:, np.searchsorted(bones, g.bones)]) for s, g in feet.items()}
 
 
 def sole_heights(foot_pts: dict[str, np.ndarray]) -> np.ndarray:

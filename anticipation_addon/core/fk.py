@@ -484,6 +484,104 @@ def world_matrices(skel: Skeleton, pose: PoseChannels) -> np.ndarray:
     return np.tensordot(flat, obj, axes=([1], [1])).transpose(0, 2, 1).reshape(mats.shape)
 
 
+def _sub_skeleton(skel: Skeleton, bones: tuple[int, ...]) -> Skeleton:
+    """The skeleton of ``bones`` (sorted, each with its parent among them or a root): the same rest data,
+    re-indexed.  Cached on ``skel`` (rest data, not edited in place)."""
+    cache = skel.__dict__.setdefault("_sub_skeletons", {})
+    hit = cache.get(bones)
+    if hit is None:
+        at = {b: k for k, b in enumerate(bones)}
+        sel = list(bones)
+        parents = [at[int(skel.parents[b])] if skel.parents[b] >= 0 else -1 for b in sel]
+        hit = cache[bones] = Skeleton(
+            names=[skel.names[b] for b in sel], parents=np.array(parents, int), rest=skel.rest[sel],
+            tails=skel.tails[sel], rotation_modes=[skel.rotation_modes[b] for b in sel],
+            connected=np.asarray(skel.connected)[sel],
+            inherit_rotation=np.asarray(skel.inherit_rotation)[sel],
+            inherit_scale=[skel.inherit_scale[b] for b in sel],
+            local_location=np.asarray(skel.local_location)[sel], object_matrix=skel.object_matrix)
+    return hit
+
+
+class ClipWorld:
+    """A clip's world matrices, (F, B, 4, 4) as :func:`world_matrices` gives them, computed when first read.
+
+    Indexing by frames (``w[i]``, ``w[a:b]``, ``w[rows]``, ``w[rows, bones]``, ...) computes only those
+    frames (each at most once); :meth:`of_bones` gives some bones on every frame by chaining only them
+    and their ancestors; ``np.asarray(w)`` (what a function that wants the whole array calls) computes
+    the rest.  A bake reads a window of a long clip, and the feet over all of it (Sections III-B, IV):
+    it needs a fraction of the clip's matrices.  Every frame comes out as the whole clip's forward
+    kinematics gives it, bit for bit (frames are chained at least two at a time, see :func:`_forward`).
+    """
+
+    ndim = 4
+    dtype = np.dtype(float)
+
+    def __init__(self, skel: Skeleton, pose: PoseChannels) -> None:
+        _check_pose(skel, pose)
+        self.skeleton, self.pose = skel, pose
+        self.shape = (len(pose.frames), len(skel), 4, 4)
+        self._rows: np.ndarray | None = None      # (F, B, 4, 4), filled where _done
+        self._done = np.zeros(self.shape[0], dtype=bool)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        full = self.full()
+        return full if dtype is None else full.astype(dtype, copy=False)
+
+    def full(self) -> np.ndarray:
+        """(F, B, 4, 4) every frame's matrices (computing those not read yet)."""
+        if not self._done.all():
+            self._compute(np.flatnonzero(~self._done))
+        return self._rows
+
+    def __getitem__(self, key):
+        first = key[0] if isinstance(key, tuple) and key else key
+        if first is Ellipsis or first is None:
+            return self.full()[key]
+        rows = np.arange(self.shape[0])[first]
+        self._compute(np.atleast_1d(rows))
+        return self._rows[key]
+
+    def _compute(self, rows: np.ndarray) -> None:
+        need = np.unique(rows[~self._done[rows]])
+        if len(need) == 0:
+            return
+        if len(need) == 1 and self.shape[0] > 1:   # a single frame would round differently: add a neighbour
+            i = int(need[0])
+            need = np.array(sorted({i, i + 1 if i + 1 < self.shape[0] else i - 1}))
+        if self._rows is None:
+            self._rows = np.empty(self.shape)
+        p = self.pose
+        whole = len(need) == self.shape[0]
+        part = p if whole else PoseChannels(p.frames[need], p.location[need], p.rotation[need], p.scale[need])
+        self._rows[need] = world_matrices(self.skeleton, part)
+        self._done[need] = True
+
+    def of_bones(self, bones: Sequence[int] | np.ndarray) -> np.ndarray:
+        """(F, len(bones), 4, 4) the matrices of ``bones`` on every frame: only they and their ancestors
+        are chained (those of the frames already read are reused)."""
+        bones = np.asarray(bones, dtype=int)
+        if self._done.all():
+            return self._rows[:, bones]
+        skel = self.skeleton
+        chain = set()
+        for b in np.unique(bones).tolist():
+            chain.add(b)
+            chain.update(skel.ancestors(b))
+        chain_t = tuple(sorted(chain))
+        if len(chain_t) == len(skel):
+            return self.full()[:, bones]
+        sub = _sub_skeleton(skel, chain_t)
+        p, sel = self.pose, list(chain_t)
+        part = PoseChannels(p.frames, p.location[:, sel], p.rotation[:, sel], p.scale[:, sel])
+        w = world_matrices(sub, part)
+        at = {b: k for k, b in enumerate(chain_t)}
+        return w[:, [at[int(b)] for b in bones]]
+
+
 def heads_tails(mats: np.ndarray, skel: Skeleton) -> tuple[np.ndarray, np.ndarray]:
     """(F, B, 3) heads and tails from pose or world matrices (Blender's ``pose_head``/``pose_tail``).
 

@@ -415,8 +415,11 @@ class RigModel:
 
     def support(self, world: np.ndarray, fps: float, ground: float | None = None,
                 **planted_kw) -> Support:
-        """COM, floor, planted feet and support margins (metres) on every frame (Sections III-B, IV)."""
-        w = self._world(world)
+        """COM, floor, planted feet and support margins (metres) on every frame (Sections III-B, IV).
+
+        ``world``: (F, B, 4, 4), or a :class:`.fk.ClipWorld` (the feet's bones are then the only ones
+        chained on every frame; the COM and margins, computed when first read, read them all)."""
+        w = world if hasattr(world, "of_bones") else self._world(world)   # a ClipWorld: the feet only
         fp = foot_points(w, self.skeleton, self.feet)
         if ground is None:
             ground = ground_height(fp, fps, self.metres_per_unit)
