@@ -115,13 +115,14 @@ def point_speeds(foot_pts: np.ndarray, fps: float) -> np.ndarray:
 
 def ground_height(foot_pts: dict[str, np.ndarray], fps: float | None = None,
                   metres_per_unit: float | None = None, percentile: float = 5.0,
-                  speed_tol_m_s: float = SPEED_TOL_M_S) -> float:
+                  speed_tol_m_s: float = SPEED_TOL_M_S, speeds: dict[str, np.ndarray] | None = None) -> float:
     """Estimated floor height (world Z, Blender units) under a clip (Section III-B).
 
     With ``fps`` and ``metres_per_unit`` it is the median height of the lowest contact point of each
     foot over the frames where that point is still (slower than ``speed_tol_m_s``), and lies in the
     lowest half of the sole heights: where feet rest is the floor.  Without them, or when no point is
     ever still, it is the ``percentile`` (default 5th) of the feet's lowest points over the clip.
+    ``speeds``: side -> :func:`point_speeds` of its points, when the caller has them.
     """
     lows = sole_heights(foot_pts)
     fallback = float(np.percentile(lows, percentile))
@@ -131,7 +132,7 @@ def ground_height(foot_pts: dict[str, np.ndarray], fps: float | None = None,
     for s in sorted(foot_pts):
         p = foot_pts[s]
         k = p[..., 2].argmin(axis=-1)
-        sp = point_speeds(p, fps)[np.arange(len(p)), k] * metres_per_unit
+        sp = (point_speeds(p, fps) if speeds is None else speeds[s])[np.arange(len(p)), k] * metres_per_unit
         z = p[np.arange(len(p)), k, 2]
         still.append(z[sp < speed_tol_m_s])
     z = np.concatenate(still)
@@ -158,25 +159,26 @@ def _fill_short_runs(mask: np.ndarray, n: int) -> np.ndarray:
 
 def planted_feet(foot_pts: dict[str, np.ndarray], fps: float, metres_per_unit: float,
                  ground: float | None = None, height_tol_m: float = HEIGHT_TOL_M,
-                 speed_tol_m_s: float = SPEED_TOL_M_S, flicker_s: float = FLICKER_S) -> dict[str, np.ndarray]:
+                 speed_tol_m_s: float = SPEED_TOL_M_S, flicker_s: float = FLICKER_S,
+                 speeds: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Side -> (F,) bool: is the foot planted on each frame (Sections III-B, IV).
 
     A foot is planted when at least one of its contact points is within ``height_tol_m`` (default
     5 cm) of the floor and moves slower than ``speed_tol_m_s`` (default 0.5 m/s) at the same time.
     Runs shorter than ``flicker_s`` (0.025 s: one frame at 30 fps, three at 120 fps) are smoothed away.
-    ``ground`` defaults to :func:`ground_height`.
+    ``ground`` defaults to :func:`ground_height`; ``speeds`` as there.
     """
     if not metres_per_unit > 0:
         raise ValueError(f"metres per unit must be positive, not {metres_per_unit}")
     if ground is None:
-        ground = ground_height(foot_pts, fps, metres_per_unit)
+        ground = ground_height(foot_pts, fps, metres_per_unit, speeds=speeds)
     h_tol = height_tol_m / metres_per_unit
     v_tol = speed_tol_m_s / metres_per_unit
     n = max(1, int(round(flicker_s * fps)) + 1)
     out = {}
     for s, p in foot_pts.items():
         near = p[..., 2] - ground < h_tol
-        slow = point_speeds(p, fps) < v_tol
+        slow = (point_speeds(p, fps) if speeds is None else speeds[s]) < v_tol
         out[s] = _fill_short_runs((near & slow).any(axis=-1), n)
     return out
 

@@ -26,6 +26,7 @@ from .contact import (
     foot_points,
     ground_height,
     planted_feet,
+    point_speeds,
     support_margins,
     support_polygon,
 )
@@ -421,9 +422,10 @@ class RigModel:
         chained on every frame; the COM and margins, computed when first read, read them all)."""
         w = world if hasattr(world, "of_bones") else self._world(world)   # a ClipWorld: the feet only
         fp = foot_points(w, self.skeleton, self.feet)
+        speeds = {s: point_speeds(p, fps) for s, p in fp.items()}   # for the floor and the planted feet
         if ground is None:
-            ground = ground_height(fp, fps, self.metres_per_unit)
-        planted = planted_feet(fp, fps, self.metres_per_unit, ground, **planted_kw)
+            ground = ground_height(fp, fps, self.metres_per_unit, speeds=speeds)
+        planted = planted_feet(fp, fps, self.metres_per_unit, ground, speeds=speeds, **planted_kw)
         tol = planted_kw.get("height_tol_m", HEIGHT_TOL_M)
         contact_height = 2.0 * tol / self.metres_per_unit
         return Support(ground=float(ground), planted=planted, foot_points=fp, contact_height=contact_height,
