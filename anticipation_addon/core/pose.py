@@ -13,8 +13,12 @@ points) and moves them rigidly:
 * the legs are two IK chains from the (moved) hips to the ankles, which stay where they are, so the feet
   do not move (Section IV).
 
-Everything is batched over a leading axis ``K`` of candidate poses.  :meth:`PointRig.to_pose_matrices`
-turns the chosen candidate back into armature-space bone matrices for writing keys.
+Everything is batched over a leading axis ``K`` of candidate poses (or of frames: the synthesis's rig of
+a window, Section V-A).  Where no joint has turned before them, all the chains are solved in one batch
+(:class:`_FreshChains`; :meth:`PointRig.chain_evaluator` for the synthesis's balance, which moves only
+the pelvis).  :meth:`PointRig.to_channels` turns candidates back into local channels for writing keys, by
+closed-form inverse FK of the moved bones (component-major 3x3 arithmetic; the bones that moved rigidly
+with their parents can keep the channels they had, :meth:`PointRig.rigid_bones`).
 """
 
 from __future__ import annotations
@@ -24,9 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fk import channels_from_pose_matrices
+from .fk import channels_from_pose_matrices, offset_matrices
 from .ik import DEFAULT_POLE, two_bone_ik
 from .roles import RoleMap
+from .rotations import normalise_quaternions
 from .skeleton import PoseChannels, Skeleton
 from .vec import affine_inverse, cross3, det3, inverse3
 
@@ -48,7 +53,6 @@ def rotvec_matrices(rv: np.ndarray) -> np.ndarray:
     return eye + s * km + (1.0 - c) * (km @ km)
 
 
-_EYE3 = np.eye(3)
 #: ``a @ CROSS_ROWS`` is the flattened cross-product matrix ``[a]x`` of each row ``a``.
 CROSS_ROWS = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
                        [0, -1, 0, 1, 0, 0, 0, 0, 0]], float)
@@ -75,9 +79,9 @@ def shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c = np.einsum("ki,ki->k", a, b)
     opposite = c < -1.0 + 1e-9
     v = ((a @ CROSS_ROWS).reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0]
-    out = (v * (1.0 / np.where(opposite, 1.0, 1.0 + c))[:, None])[:, :, None] * v[:, None, :]
+    out = np.einsum("ki,kj->kij", v * (1.0 / np.where(opposite, 1.0, 1.0 + c))[:, None], v)
     out += (v @ CROSS_ROWS).reshape(-1, 3, 3)
-    out += c[:, None, None] * _EYE3
+    out.reshape(-1, 9)[:, ::4] += c[:, None]            # + c I
     if opposite.any():
         alt = cross3(a[opposite], [0.0, 0.0, 1.0])
         bad = np.linalg.norm(alt, axis=1) < 1e-6
@@ -119,13 +123,18 @@ class PointRig:
     Args:
         skel: the skeleton.
         role_map: role -> bones (own bone first, then extra bones sharing its rotation).
-        world: (B, 4, 4) world matrices of every bone on this frame.
+        world: (B, 4, 4) world matrices of every bone on this frame (or (F, B, 4, 4): a rig of F frames,
+            whose candidates are the frames).
         attached: name -> (owner bone index, (3,) world position) of extra points carried rigidly by a
             bone: head top, hand ends, toe tips, foot contact points, ...
+        points: a function of the rig (its structure set: :attr:`names`, :attr:`index`) giving its
+            (F, N, 3) points on every frame, for a caller that computes them itself (the synthesis has
+            every attached point on every frame); by default the bones' heads and the attached positions.
     """
 
     def __init__(self, skel: Skeleton, role_map: RoleMap, world: np.ndarray,
-                 attached: dict[str, tuple[int, np.ndarray]]) -> None:
+                 attached: dict[str, tuple[int, np.ndarray]],
+                 points: Callable[[PointRig], np.ndarray] | None = None) -> None:
         self.skel = skel
         self.role_map = role_map
         world = np.asarray(world, float)
@@ -141,17 +150,24 @@ class PointRig:
         if struct is None:
             struct = cache[key] = self._structure(skel, role_map, attached)
         self.__dict__.update(struct)
-        nf = len(self.worlds)
-        heads = self.worlds[:, :, :3, 3][:, self.bones]
-        if attached:
-            extra = np.stack([np.broadcast_to(np.asarray(p, float), (nf, 3)) for _, p in attached.values()],
-                             axis=1)
-            heads = np.concatenate([heads, extra], axis=1)
         #: (F, N, 3) the points on every frame; :attr:`positions` (N, 3) on the first.
-        self.frame_positions = heads[:, self._entry_order]
+        self.frame_positions = self._points(attached) if points is None else points(self)
         self.positions = self.frame_positions[0]
         self.arm_lengths = {s: self._lengths(self.arm[s]) for s in SIDES}
         self.leg_lengths = {s: self._lengths(self.leg[s]) for s in SIDES}
+
+    def _points(self, attached: dict[str, tuple[int, np.ndarray]]) -> np.ndarray:
+        """(F, N, 3) the bones' heads and the attached points on every frame, in the rig's order."""
+        nf = len(self.worlds)
+        heads = self.worlds[:, :, :3, 3][:, self.bones]
+        if attached:
+            pos = [np.asarray(p, float) for _, p in attached.values()]
+            if all(p.shape == (3,) for p in pos):        # one position each: the same on every frame
+                extra = np.broadcast_to(np.stack(pos), (nf, len(pos), 3))
+            else:
+                extra = np.stack([np.broadcast_to(p, (nf, 3)) for p in pos], axis=1)
+            heads = np.concatenate([heads, extra], axis=1)
+        return heads[:, self._entry_order]
 
     def _structure(self, skel: Skeleton, role_map: RoleMap, attached: dict[str, tuple[int, np.ndarray]]
                    ) -> dict:
@@ -214,9 +230,13 @@ class PointRig:
                                         [self.head_point(self.leg[s][2])]) for s in SIDES}
         for arr in (self._entry_order, self.owner, *self.foot_mask.values()):
             arr.flags.writeable = False
+        # Filled by _tracked, _chain_plan and _channels_constants, shared by the rigs of this structure.
+        self._tracked_cache: dict = {}
+        self._chain_plans: dict = {}
+        self._constants: dict = {}
         return {k: self.__dict__[k] for k in ("bones", "slot", "_entry_order", "names", "index", "owner",
                                               "_desc", "moved", "sub", "joints", "arm", "leg", "_head_index",
-                                              "foot_mask")}
+                                              "foot_mask", "_tracked_cache", "_chain_plans", "_constants")}
 
     # ----------------------------------------------------------------------------------------------
     def _descendants(self, b: int) -> set[int]:
@@ -296,7 +316,6 @@ class PointRig:
         pts = base.copy()
         subs = self.sub if track is None else self._tracked(tuple(int(t) for t in track))
         n_tracked = len(self.bones) if track is None else len(track)
-        deltas = np.broadcast_to(np.eye(3), (k, n_tracked, 3, 3)).copy()
         reached: dict[str, np.ndarray] = {}
         if pelvis_offset is not None:
             pts += np.asarray(pelvis_offset, float).reshape(k, 1, 3)
@@ -304,6 +323,8 @@ class PointRig:
         steps = [(bone, np.broadcast_to(np.asarray(rotvec, float), (k, 3)) * frac)
                  for role, rotvec in rotations or () if role in self.joints
                  for bone, frac in self.joints[role]]
+        # Until a joint turns every delta is the identity (built then, or by the chains at once).
+        deltas = np.broadcast_to(np.eye(3), (k, n_tracked, 3, 3)).copy() if steps or elbow_flex else None
         if steps:
             mats = rotvec_matrices(np.concatenate([rv for _, rv in steps])).reshape(len(steps), k, 3, 3)
             for (bone, _), rot in zip(steps, mats, strict=True):
@@ -325,21 +346,71 @@ class PointRig:
             self._keep_legs_in_reach(pts, base, ankle_targets)
         if callable(wrist_targets):
             wrist_targets, swivels = wrist_targets(pts)
+        chains = self._chains(k, base, wrist_targets, swivels, arm_poles, fix_feet or bool(ankle_targets),
+                              ankle_targets, leg_poles)
+        fresh = self._fresh_chains(chains, k, outward) if chains and deltas is None else None
+        if fresh is not None:
+            deltas = fresh.solve(pts, base, reached, track)
+        else:
+            if deltas is None:
+                deltas = np.broadcast_to(np.eye(3), (k, n_tracked, 3, 3)).copy()
+            if chains:
+                self._solve_chains(pts, deltas, reached, chains, base, outward, subs)
+        return PoseState(points=pts, deltas=deltas, reached=reached)
+
+    def chain_evaluator(self, k: int, wrist_targets: dict[str, np.ndarray] | None = None,
+                        swivels: dict[str, np.ndarray] | None = None,
+                        arm_poles: dict[str, np.ndarray] | None = None,
+                        ankle_targets: dict[str, np.ndarray] | None = None,
+                        leg_poles: dict[str, np.ndarray] | None = None,
+                        outward: bool = True) -> Callable[..., PoseState]:
+        """``f(pelvis_offset, track=None)``, the :meth:`evaluate` of ``k`` candidates with these chains
+        (``fix_feet=True``, no joint rotations) for one pelvis offset after another, as the synthesis's
+        balance moves the body (Section V-A-2): the chains' targets, poles, swivels and lengths are
+        gathered once for all of them."""
+        base = np.broadcast_to(self.frame_positions, (k,) + self.frame_positions.shape[1:])
+        chains = self._chains(k, base, wrist_targets, swivels, arm_poles, True, ankle_targets, leg_poles)
+        fresh = self._fresh_chains(chains, k, outward) if len(self.frame_positions) in (1, k) else None
+
+        def evaluate(pelvis_offset: np.ndarray | None = None, track: np.ndarray | None = None) -> PoseState:
+            if fresh is None:
+                return self.evaluate(k, pelvis_offset=pelvis_offset, wrist_targets=wrist_targets,
+                                     swivels=swivels, arm_poles=arm_poles, fix_feet=True,
+                                     ankle_targets=ankle_targets, outward=outward, leg_poles=leg_poles,
+                                     track=track)
+            pts = base.copy()
+            if pelvis_offset is not None:
+                pts += np.asarray(pelvis_offset, float).reshape(k, 1, 3)
+            reached: dict[str, np.ndarray] = {}
+            deltas = fresh.solve(pts, base, reached, track)
+            return PoseState(points=pts, deltas=deltas, reached=reached)
+
+        return evaluate
+
+    def _chains(self, k: int, base: np.ndarray, wrist_targets: dict | None, swivels: dict | None,
+                arm_poles: dict | None, legs: bool, ankle_targets: dict | None,
+                leg_poles: dict | None) -> list:
+        """The IK chains to solve: (key, bones, (K, 3) target, pole or None, swivel or None) each, the arms
+        of ``wrist_targets`` and, with ``legs``, both legs (to their ``ankle_targets`` or where the ankles
+        are)."""
         chains = []
         for side, target in (wrist_targets or {}).items():
             chains.append(("arm_" + side, self.arm[side], np.broadcast_to(target, (k, 3)),
                            None if arm_poles is None else arm_poles.get(side),
                            None if swivels is None else swivels.get(side)))
-        if fix_feet or ankle_targets:
+        if legs:
             for side in SIDES:
                 target = base[:, self.head_point(self.leg[side][2])]
                 if ankle_targets and side in ankle_targets:
                     target = ankle_targets[side]
                 pole = None if leg_poles is None else leg_poles.get(side)
                 chains.append(("leg_" + side, self.leg[side], np.broadcast_to(target, (k, 3)), pole, None))
-        if chains:
-            self._solve_chains(pts, deltas, reached, chains, base, outward, subs)
-        return PoseState(points=pts, deltas=deltas, reached=reached)
+        return chains
+
+    def _fresh_chains(self, chains: list, k: int, outward: bool) -> _FreshChains | None:
+        """A :class:`_FreshChains` solving ``chains`` at once, or None where :meth:`_chain_plan` has none."""
+        plan = self._chain_plan(tuple((c[0], c[1]) for c in chains))
+        return None if plan is None else _FreshChains(self, chains, k, outward, plan)
 
     def _keep_legs_in_reach(self, pts: np.ndarray, base: np.ndarray,
                             ankle_targets: dict[str, np.ndarray] | None) -> None:
@@ -362,7 +433,7 @@ class PointRig:
 
     def _tracked(self, track: tuple[int, ...]) -> dict[int, np.ndarray]:
         """Bone -> positions in ``track`` of the tracked slots in its subtree (cached per ``track``)."""
-        cache = self.__dict__.setdefault("_tracked_cache", {})
+        cache = self._tracked_cache
         hit = cache.get(track)
         if hit is None:
             pos = np.arange(len(track))
@@ -381,14 +452,9 @@ class PointRig:
             return
         deltas[:, sub] = rot[:, None] @ deltas[:, sub]
 
-    def _solve_chains(self, pts: np.ndarray, deltas: np.ndarray, reached: dict[str, np.ndarray],
-                      chains: list, base: np.ndarray, outward: bool = True, subs: dict | None = None) -> None:
-        """Re-solve arm and leg chains by two-bone IK in one batch (Sections III-C-4, IV, V-A).
-
-        Arms: elbow swivel from ``pole`` (default elbow down), positive outward on both sides; the hand
-        follows the forearm.  Legs: the knee stays in its current plane and the foot keeps its
-        orientation at its (new) ankle position.
-        """
+    def _chain_inputs(self, pts: np.ndarray, chains: list, outward: bool) -> tuple[np.ndarray, ...]:
+        """The chains' roots, old mid and end joints, targets, poles, swivels and bone lengths, (C K, ...)
+        rows chain after chain (see :meth:`_solve_chains`)."""
         k = pts.shape[0]
         roots, mids, ends, targets, poles, sw, l1, l2 = [], [], [], [], [], [], [], []
         for key, (b0, b1, b2), target, pole, swivel in chains:
@@ -397,15 +463,19 @@ class PointRig:
             if key.startswith("arm"):
                 p = np.broadcast_to(DEFAULT_POLE if pole is None else pole, (k, 3))
                 # "Outward" must mean away from the body on both sides: flip the sign where needed.
-                centre = pts[:, self.role_point("back")] if "back" in self.role_map else pts[:, 0]
-                out_dir = cross3(target - r, p)
-                sign = np.where(np.sum(out_dir * (r - centre), axis=1) >= 0, 1.0, -1.0) if outward else 1.0
+                sign = 1.0
+                if outward:
+                    centre = pts[:, self.role_point("back")] if "back" in self.role_map else pts[:, 0]
+                    out_dir = cross3(target - r, p)
+                    sign = np.where(np.sum(out_dir * (r - centre), axis=1) >= 0, 1.0, -1.0)
                 sw.append(sign * (0.0 if swivel is None else np.broadcast_to(swivel, (k,))))
             else:
-                axis = target - r
-                axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
-                off = (m - r) - np.sum((m - r) * axis, axis=1, keepdims=True) * axis
-                p = off if pole is None else np.broadcast_to(pole, (k, 3))
+                if pole is None:
+                    axis = target - r
+                    axis = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-300)
+                    p = (m - r) - np.sum((m - r) * axis, axis=1, keepdims=True) * axis
+                else:
+                    p = np.broadcast_to(pole, (k, 3))
                 sw.append(np.zeros(k))
             roots.append(r)
             mids.append(m)
@@ -415,11 +485,31 @@ class PointRig:
             l1.append(np.full(k, lengths[0]))
             l2.append(np.full(k, lengths[1]))
         cat = np.concatenate
-        r, m_old, e_old = cat(roots), cat(mids), cat(ends)
-        mid, end, ok = two_bone_ik(r, cat(l1), cat(l2), cat(targets), pole=cat(poles), swivel=cat(sw))
+        return (cat(roots), cat(mids), cat(ends), cat(targets), cat(poles), cat(sw), cat(l1), cat(l2))
+
+    @staticmethod
+    def _chain_arcs(r: np.ndarray, m_old: np.ndarray, e_old: np.ndarray, targets: np.ndarray,
+                    poles: np.ndarray, sw: np.ndarray, l1: np.ndarray, l2: np.ndarray
+                    ) -> tuple[np.ndarray, ...]:
+        """Two-bone IK of the chains (rows), and the shortest arcs turning the upper bone (about the root)
+        and then the lower bone (about the new mid joint) onto the solution: (mid, end, reached, a1, a2)."""
+        mid, end, ok = two_bone_ik(r, l1, l2, targets, pole=poles, swivel=sw)
         a1 = shortest_arc(m_old - r, mid - r)
         e1 = r + np.einsum("kij,kj->ki", a1, e_old - r)
         a2 = shortest_arc(e1 - mid, end - mid)
+        return mid, end, ok, a1, a2
+
+    def _solve_chains(self, pts: np.ndarray, deltas: np.ndarray, reached: dict[str, np.ndarray],
+                      chains: list, base: np.ndarray, outward: bool = True, subs: dict | None = None) -> None:
+        """Re-solve arm and leg chains by two-bone IK in one batch (Sections III-C-4, IV, V-A).
+
+        Arms: elbow swivel from ``pole`` (default elbow down), positive outward on both sides; the hand
+        follows the forearm.  Legs: the knee stays in its current plane and the foot keeps its
+        orientation at its (new) ankle position.
+        """
+        k = pts.shape[0]
+        r, m_old, e_old, targets, poles, sw, l1, l2 = self._chain_inputs(pts, chains, outward)
+        mid, end, ok, a1, a2 = self._chain_arcs(r, m_old, e_old, targets, poles, sw, l1, l2)
         for j, (key, (b0, b1, b2), _t, _p, _s) in enumerate(chains):
             rows = slice(j * k, (j + 1) * k)
             reached[key] = ok[rows]
@@ -431,6 +521,53 @@ class PointRig:
                 deltas[:, (self.sub if subs is None else subs)[b2]] = np.eye(3)
                 a0 = base[:, self.head_point(b2)]
                 pts[:, mask] = base[:, mask] + (end[rows] - a0)[:, None, :]
+
+    def _chain_plan(self, chains: tuple[tuple[str, tuple[int, int, int]], ...]) -> dict | None:
+        """How :class:`_FreshChains` moves the points and bones of ``chains`` ((key, bones) each), cached
+        per rig structure; None where the chains' subtrees overlap or a mid bone does not descend from its
+        root bone (then :meth:`_solve_chains` turns them one after the other).
+
+        ``turned`` (M,) the points the chains turn (not a leg's foot, which is placed afterwards) and
+        ``chain`` (M,) whose; ``lower`` (M,) bool, those the lower bone carries (turned again about the
+        mid joint); ``feet``/``foot_chain`` a leg's foot points; ``classes`` (P,) each bone slot's
+        delta: 0 the identity, 1 + c chain c's upper arc, 1 + C + c its lower arc after the upper."""
+        plans = self._chain_plans
+        if chains in plans:
+            return plans[chains]
+        n_chains = len(chains)
+        classes = np.zeros(len(self.bones), int)
+        claimed = np.zeros(len(self.bones), bool)
+        turned, chain, lower, feet, foot_chain = [], [], [], [], []
+        plan: dict | None = None
+        for c, (key, (b0, b1, b2)) in enumerate(chains):
+            s0, s1, s2 = self.sub[b0], self.sub[b1], self.sub[b2]
+            m0, m1 = self.moved[b0], self.moved[b1]
+            if (claimed[s0].any() or not (s0.start <= s1.start and s1.stop <= s0.stop)
+                    or not (s1.start <= s2.start and s2.stop <= s1.stop)):
+                break
+            claimed[s0] = True
+            classes[s0] = 1 + c
+            classes[s1] = 1 + n_chains + c
+            foot: set[int] = set()
+            if key.startswith("leg"):
+                classes[s2] = 0
+                foot = {int(x) for x in self.foot_mask[key[-1]]}
+                feet += sorted(foot)
+                foot_chain += [c] * len(foot)
+            for q in range(m0.start, m0.stop):
+                if q not in foot:
+                    turned.append(q)
+                    chain.append(c)
+                    lower.append(m1.start <= q < m1.stop)
+        else:
+            lower_arr = np.array(lower, bool)
+            plan = {"turned": np.array(turned, int), "chain": np.array(chain, int),
+                    "lower": np.flatnonzero(lower_arr), "lower_chain": np.array(chain, int)[lower_arr],
+                    "feet": np.array(feet, int), "foot_chain": np.array(foot_chain, int),
+                    "ankles": np.array([self.head_point(b[2]) for _, b in chains], int),
+                    "classes": classes}
+        plans[chains] = plan
+        return plan
 
     def points_dict(self, state: PoseState, i: int | None = None) -> dict[str, np.ndarray]:
         """Role joint positions and attached points of ``state`` as a dict (K, 3) (or (3,) for ``i``)."""
@@ -444,7 +581,8 @@ class PointRig:
             out = {k: v[i] for k, v in out.items()}
         return out
 
-    def to_channels(self, state: PoseState, channels: PoseChannels, i: int | None = 0) -> PoseChannels:
+    def to_channels(self, state: PoseState, channels: PoseChannels, i: int | None = 0,
+                    keep: np.ndarray | None = None) -> PoseChannels:
         """Local channels of candidate ``i`` (or of every candidate, ``i=None``), ready to key.
 
         Inverse FK of the moved bones: bones in the point set get their new world orientation (their
@@ -452,46 +590,363 @@ class PointRig:
         that into channels; every other bone (fingers, twist and face bones) keeps its channels from
         ``channels`` (the frame's own: one frame, or one per candidate for a multi-frame rig) and so
         follows its parent.  With a non-uniformly scaled armature object the world deltas are taken to
-        armature space and orthonormalised (the nearest rotation).
+        armature space and orthonormalised (the nearest rotation).  Where every bone of the point set
+        inherits fully from its parent (Blender's usual case) the inverse FK is done here in closed form
+        on the 3x3 parts, component-major (:func:`_basis_channels`): the same arithmetic as
+        :func:`.fk.channels_from_pose_matrices`, without its 4x4 matrices of every bone.
+
+        ``keep``: bones of the point set that moved rigidly with their parents (:meth:`rigid_bones`)
+        and whose channels in ``channels`` are the rig's own pose there (the caller vouches for that):
+        their local channels are unchanged, so they are taken from ``channels`` in the form inverse FK
+        gives them (the quaternion unit with w >= 0, no location on a connected bone) instead of being
+        recomputed; one with a scale that is not positive (which inverse FK would split another way),
+        or on a rig that does not inherit fully, is recomputed all the same.
         """
         skel = self.skel
-        fixed = self.__dict__.get("_to_channels_fixed")
-        if fixed is None:
-            # What does not depend on the candidates, once per rig: the armature object's inverse, the
-            # moved bones' old orientations in armature space and their head points.
-            obj = skel.object_matrix
-            obj_inv = affine_inverse(obj)
-            gram = obj[:3, :3].T @ obj[:3, :3]
-            bones = np.array(self.bones, int)
-            identity = bool(np.array_equal(obj, np.eye(4)))
-            old_rot = self.worlds[:, bones, :3, :3]
-            fixed = self._to_channels_fixed = {
-                "obj3": obj[:3, :3], "obj_inv": obj_inv, "identity": identity,
-                "uniform": bool(np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12)),
-                "bones": bones, "old_arm": old_rot if identity else obj_inv[:3, :3] @ old_rot,
-                "heads": np.array([self.head_point(b) for b in self.bones], int)}
-        obj3, obj_inv, bones = fixed["obj3"], fixed["obj_inv"], fixed["bones"]
+        fixed = self._channels_constants()
+        obj3, bones = fixed["obj3"], fixed["bones"]
         rows = np.arange(len(state.points)) if i is None else np.array([i])
         f = len(rows)
-        old_rot = fixed["old_arm"] if len(self.worlds) == len(state.points) else fixed["old_arm"][[0]]
-        old_rot = np.broadcast_to(old_rot, (len(state.points),) + old_rot.shape[1:])[rows]
-        if fixed["identity"]:
-            arm_deltas = state.deltas[rows]                 # the usual armature: world = armature space
-        else:
-            arm_deltas = inverse3(obj3) @ state.deltas[rows] @ obj3
-            if not fixed["uniform"]:
-                arm_deltas = nearest_rotations(arm_deltas)  # a non-uniformly scaled object
-        mats = np.broadcast_to(np.eye(4), (f, len(skel), 4, 4)).copy()
-        moved = mats[:, bones]
-        moved[..., :3, :3] = arm_deltas @ old_rot
-        heads = state.points[rows][:, fixed["heads"]]
-        moved[..., :3, 3] = heads @ obj_inv[:3, :3].T + obj_inv[:3, 3]
-        mats[:, bones] = moved
         src = np.arange(f) if len(channels) == f else np.zeros(f, int)
-        new = channels_from_pose_matrices(skel, mats, channels.frames[src], bones=bones)
-        out = PoseChannels(channels.frames[src].copy(), channels.location[src].copy(),
-                           channels.rotation[src].copy(), channels.scale[src].copy())
-        out.location[:, bones] = new.location[:, bones]
-        out.rotation[:, bones] = new.rotation[:, bones]
-        out.scale[:, bones] = new.scale[:, bones]
+        out = PoseChannels(*(getattr(channels, a).copy() if len(channels) == f else getattr(channels, a)[src]
+                             for a in ("frames", "location", "rotation", "scale")))
+        # The bones recomputed (slots), and the slots whose new orientations and heads they need.
+        conv = np.arange(len(bones))
+        if keep is not None and len(keep) and fixed["simple"]:
+            kept = np.isin(bones, np.asarray(keep, int))
+            kept[kept] = np.all(out.scale[:, bones[kept]] > 0.0, axis=(0, 2))
+            conv = np.flatnonzero(~kept)
+            kb = bones[kept]
+            q = normalise_quaternions(out.rotation[:, kb])
+            q[q[..., 0] < 0.0] *= -1.0
+            out.rotation[:, kb] = q
+            out.location[:, kb[fixed["bone_connected"][kept]]] = 0.0
+        if not len(conv):
+            return out
+        need = np.union1d(conv, fixed["parent_slots"][conv][~fixed["is_root"][conv]])
+        # The bones' new orientations and heads in armature space, component-major (3, 3, F, N): their
+        # deltas times their old orientations (the rig's frame of each candidate).
+        worlds = self.worlds if len(self.worlds) == len(state.points) else self.worlds[[0]]
+        old_rot = np.take(worlds, bones[need], axis=1)[..., :3, :3]
+        deltas = np.take(state.deltas if i is None else state.deltas[rows], need, axis=1)
+        if not fixed["identity"]:
+            old_rot = fixed["obj_inv"][:3, :3] @ old_rot
+            deltas = inverse3(obj3) @ deltas @ obj3
+            if not fixed["uniform"]:
+                deltas = nearest_rotations(deltas.reshape(-1, 3, 3)).reshape(deltas.shape)  # non-uniform
+        old_rot = np.broadcast_to(old_rot, (len(state.points), len(need), 3, 3))
+        if i is not None:
+            old_rot = old_rot[rows]
+        shape = (3, 3) + deltas.shape[:2]
+        rot = _cm_mul(*(np.ascontiguousarray(m.transpose(2, 3, 0, 1)).reshape(3, 3, -1)
+                        for m in (deltas, old_rot))).reshape(shape)
+        heads = np.take(state.points if i is None else state.points[rows], fixed["heads"][need], axis=1)
+        if not fixed["identity"]:
+            heads = heads @ fixed["obj_inv"][:3, :3].T + fixed["obj_inv"][:3, 3]
+        heads = np.ascontiguousarray(heads.transpose(2, 0, 1))
+        cb = bones[conv]
+        if fixed["simple"]:
+            at = np.searchsorted(need, conv)
+            par = np.searchsorted(need, fixed["parent_slots"][conv])
+            loc, quat, scale = _basis_channels(rot, heads, at, np.where(fixed["is_root"][conv], -1, par),
+                                               fixed["offset_rot"][..., conv], fixed["offset_loc"][..., conv],
+                                               np.flatnonzero(fixed["bone_connected"][conv]))
+        else:
+            mats = np.broadcast_to(np.eye(4), (f, len(skel), 4, 4)).copy()
+            moved = mats[:, bones[need]]
+            moved[..., :3, :3] = rot.transpose(2, 3, 0, 1)
+            moved[..., :3, 3] = heads.transpose(1, 2, 0)
+            mats[:, bones[need]] = moved
+            new = channels_from_pose_matrices(skel, mats, channels.frames[src], bones=cb)
+            loc, quat, scale = new.location[:, cb], new.rotation[:, cb], new.scale[:, cb]
+        out.location[:, cb] = loc
+        out.rotation[:, cb] = quat
+        out.scale[:, cb] = scale
         return out
+
+    def rigid_bones(self, state: PoseState) -> np.ndarray:
+        """Bones of the point set (not roots) that moved rigidly with their parents in ``state``, whose
+        local channels therefore did not change (see :meth:`to_channels`): the same delta as the parent
+        on every candidate (exactly), and the head where that motion takes it from the parent's head (to
+        1e-12 of the rig's size; a chain's lower bone turns about the solved mid joint, which its head
+        meets only as closely as the chain's bone lengths match).  None on a rig whose bones do not all
+        inherit fully from their parents."""
+        fixed = self._channels_constants()
+        if not fixed["simple"] or state.deltas.shape[1] != len(self.bones):
+            return np.zeros(0, int)
+        child = np.flatnonzero(~fixed["is_root"])
+        par = fixed["parent_slots"][child]
+        d = state.deltas
+        same = np.all(d[:, child] == d[:, par], axis=(0, 2, 3))
+        child, par = child[same], par[same]
+        heads = fixed["heads"]
+        base = self.frame_positions
+        old = base[:, heads[child]] - base[:, heads[par]]
+        new = state.points[:, heads[child]] - state.points[:, heads[par]]
+        off = new - np.einsum("kcij,kcj->kci", d[:, par], np.broadcast_to(old, new.shape))
+        tol = 1e-12 * max(float(np.abs(base).max()), 1.0)
+        return fixed["bones"][child[np.all(np.abs(off) <= tol, axis=(0, 2))]]
+
+    def _channels_constants(self) -> dict:
+        """What :meth:`to_channels` needs that depends only on the rig's structure (computed once, shared
+        by the rigs of the skeleton): the armature object's inverse, the bones of the point set, their
+        head points and, for the closed form, their parents (slots), rest offsets and connected flags."""
+        hit = self._constants.get("channels")
+        if hit is not None:
+            return hit
+        skel = self.skel
+        obj = skel.object_matrix
+        obj_inv = affine_inverse(obj)
+        gram = obj[:3, :3].T @ obj[:3, :3]
+        bones = np.array(self.bones, int)
+        parents = np.asarray(skel.parents)[bones]
+        # Blender's usual case (``parent_pose @ offset @ basis``): local location, and a root or full
+        # inheritance of the parent's rotation and scale.
+        simple = np.asarray(skel.local_location, bool)[bones] & (
+            (parents < 0) | (np.asarray(skel.inherit_rotation, bool)[bones]
+                             & np.array([skel.inherit_scale[b] == "FULL" for b in bones])))
+        offs = offset_matrices(skel)[bones]
+        hit = self._constants["channels"] = {
+            "obj3": obj[:3, :3], "obj_inv": obj_inv, "identity": bool(np.array_equal(obj, np.eye(4))),
+            "uniform": bool(np.allclose(gram, np.eye(3) * gram[0, 0], rtol=1e-9, atol=1e-12)),
+            "bones": bones, "heads": np.array([self.head_point(b) for b in self.bones], int),
+            "simple": bool(simple.all()) and all(p < 0 or p in self.slot for p in parents.tolist()),
+            "parent_slots": np.array([self.slot.get(int(p), 0) for p in parents], int),
+            "is_root": parents < 0,
+            "offset_rot": np.ascontiguousarray(offs[:, :3, :3].transpose(1, 2, 0))[:, :, None],
+            "offset_loc": np.ascontiguousarray(offs[:, :3, 3].T)[:, None],
+            "bone_connected": np.asarray(skel.connected, bool)[bones]}
+        return hit
+
+
+class _FreshChains:
+    """:meth:`PointRig._solve_chains` where no joint has turned yet (every delta the identity), all chains
+    at once by their :meth:`PointRig._chain_plan`: the same arcs, the points turned as
+    :meth:`PointRig._turn` turns them (the lower bone's again about the new mid joint), the legs' feet
+    placed at their ankles.  What does not depend on the points (targets, given poles and swivels,
+    lengths) is gathered once, rows chain after chain as :meth:`PointRig._chain_inputs` has them."""
+
+    def __init__(self, rig: PointRig, chains: list, k: int, outward: bool, plan: dict) -> None:
+        self.rig, self.chains, self.k, self.plan = rig, chains, k, plan
+        self.ids = np.array([[rig.head_point(b) for b in bones] for _, bones, *_ in chains], int)
+        self.targets = np.concatenate([t for _, _, t, _, _ in chains])
+        arm = [key.startswith("arm") for key, *_ in chains]
+        # Dynamic inputs: a leg's pole where none is given (the knee's current plane), an arm's swivel
+        # sign where "outward" depends on the pose; see PointRig._chain_inputs.
+        self.dynamic = [j for j, (key, _b, _t, pole, _s) in enumerate(chains)
+                        if (arm[j] and outward) or (not arm[j] and pole is None)]
+        poles, sw, l1, l2 = [], [], [], []
+        for j, (key, _bones, _t, pole, swivel) in enumerate(chains):
+            lengths = rig.arm_lengths[key[-1]] if arm[j] else rig.leg_lengths[key[-1]]
+            if arm[j]:
+                poles.append(np.broadcast_to(DEFAULT_POLE if pole is None else pole, (k, 3)))
+                sw.append(np.zeros(k) if swivel is None else 1.0 * np.broadcast_to(swivel, (k,)))
+            else:
+                poles.append(np.zeros((k, 3)) if pole is None else np.broadcast_to(pole, (k, 3)))
+                sw.append(np.zeros(k))
+            l1.append(np.full(k, lengths[0]))
+            l2.append(np.full(k, lengths[1]))
+        self.poles, self.sw = np.concatenate(poles), np.concatenate(sw)
+        self.l1, self.l2 = np.abs(np.concatenate(l1)), np.abs(np.concatenate(l2))
+        # two_bone_ik's constants of the chains' lengths, and of their poles and swivels where given.
+        self.reach_max = self.l1 + self.l2
+        self.reach_min = np.abs(self.l1 - self.l2)
+        self.tol = 1e-12 * np.maximum(self.reach_max, 1e-12)
+        self.diff = self.l1 - self.l2
+        self.folds = self.diff * self.reach_max
+        self.stretch = np.where(self.l1 >= self.l2, self.l1, -self.l1)
+        self.pole_floor = (None if self.dynamic else
+                           1e-6 * np.maximum(np.sqrt(np.einsum("fi,fi->f", self.poles, self.poles)), 1e-12))
+        self.no_swivel = not self.dynamic and not np.any(self.sw)
+
+    def _ik(self, r: np.ndarray, poles: np.ndarray, sw: np.ndarray) -> tuple[np.ndarray, ...]:
+        """:func:`.ik.two_bone_ik` of the chains from roots ``r`` to their targets (rows chain after chain),
+        its arithmetic step for step with the lengths' terms computed once; where a row is degenerate (a
+        target on its root, a chain folded onto it, a pole along its axis) two_bone_ik itself."""
+        target = self.targets
+        offset = target - r
+        dist = np.sqrt(np.einsum("fi,fi->f", offset, offset))
+        d = np.minimum(np.maximum(dist, self.reach_min), self.reach_max)
+        if not (dist.min() > 1e-9 and d.min() > 1e-12):
+            return two_bone_ik(r, self.l1, self.l2, target, pole=poles, swivel=sw)
+        axis = offset / dist[:, None]
+        perp = poles - np.einsum("fi,fi->f", poles, axis)[:, None] * axis
+        n = np.sqrt(np.einsum("fi,fi->f", perp, perp))
+        floor = (1e-6 * np.maximum(np.sqrt(np.einsum("fi,fi->f", poles, poles)), 1e-12)
+                 if self.pole_floor is None else self.pole_floor)
+        if not np.all((n > floor) & (n > 1e-12)):
+            return two_bone_ik(r, self.l1, self.l2, target, pole=poles, swivel=sw)
+        reached = (dist <= self.reach_max + self.tol) & (dist >= self.reach_min - self.tol)
+        along = (self.folds + d * d) / (2.0 * d)
+        heron = (np.maximum(self.reach_max + d, 0.0) * np.maximum(self.reach_max - d, 0.0)
+                 * np.maximum(d + self.diff, 0.0) * np.maximum(d - self.diff, 0.0))
+        radius = np.sqrt(heron) / (2.0 * d)
+        along = np.minimum(np.maximum(along, -self.l1), self.l1)
+        radius = np.minimum(radius, self.l1)
+        straight = ~reached
+        if straight.any():
+            along = np.where(straight, np.where(dist > self.reach_max, self.l1, self.stretch), along)
+            radius = np.where(straight, 0.0, radius)
+        u = perp / n[:, None]
+        if self.no_swivel:      # (cos 0 = 1, and the sine's term, + 0, changes nothing)
+            mid = r + along[:, None] * axis + radius[:, None] * u
+        else:
+            mid = r + along[:, None] * axis + (radius * np.cos(sw))[:, None] * u \
+                + (radius * np.sin(sw))[:, None] * cross3(axis, u)
+        end = target if reached.all() else np.where(reached[:, None], target, r + d[:, None] * axis)
+        return mid, end, reached
+
+    def solve(self, pts: np.ndarray, base: np.ndarray, reached: dict[str, np.ndarray],
+              track: np.ndarray | None) -> np.ndarray:
+        """Solve the chains on ``pts`` (K, N, 3) in place (``base``: the points before anything moved),
+        fill ``reached``; returns the (K, P or len(track), 3, 3) deltas: the identity, a chain's upper arc,
+        or its lower arc times its upper arc."""
+        k, plan, n_chains = self.k, self.plan, len(self.chains)
+        r, m_old, e_old = np.ascontiguousarray(pts[:, self.ids].transpose(2, 1, 0, 3)).reshape(3, -1, 3)
+        poles, sw = self.poles, self.sw
+        if self.dynamic:
+            sub = [self.chains[j] for j in self.dynamic]
+            _r, _m, _e, _t, p_dyn, s_dyn, _l1, _l2 = self.rig._chain_inputs(pts, sub, True)
+            poles, sw = poles.copy(), sw.copy()
+            for i, j in enumerate(self.dynamic):
+                rows, dyn = slice(j * k, (j + 1) * k), slice(i * k, (i + 1) * k)
+                poles[rows], sw[rows] = p_dyn[dyn], s_dyn[dyn]
+        mid, end, ok = self._ik(r, poles, sw)
+        a1 = shortest_arc(m_old - r, mid - r)
+        e1 = r + np.einsum("kij,kj->ki", a1, e_old - r)
+        a2 = shortest_arc(e1 - mid, end - mid)
+        for j, (key, *_rest) in enumerate(self.chains):
+            reached[key] = ok[j * k:(j + 1) * k]
+        # (K, C, ...) per frame and chain.
+        a1 = a1.reshape(n_chains, k, 3, 3).transpose(1, 0, 2, 3)
+        a2 = a2.reshape(n_chains, k, 3, 3).transpose(1, 0, 2, 3)
+        r = r.reshape(n_chains, k, 3).transpose(1, 0, 2)
+        mid = mid.reshape(n_chains, k, 3).transpose(1, 0, 2)
+        turned, chain, lower, lc = plan["turned"], plan["chain"], plan["lower"], plan["lower_chain"]
+        if len(turned):
+            rc = r[:, chain]
+            q = np.einsum("kmij,kmj->kmi", a1[:, chain], pts[:, turned] - rc) + rc
+            if len(lower):
+                mc = mid[:, lc]
+                q[:, lower] = np.einsum("kmij,kmj->kmi", a2[:, lc], q[:, lower] - mc) + mc
+            pts[:, turned] = q
+        if len(plan["feet"]):
+            # The feet keep their origination orientation and sit at their (reached) ankle positions.
+            end = end.reshape(n_chains, k, 3).transpose(1, 0, 2)
+            fc = plan["foot_chain"]
+            a0 = base[:, plan["ankles"]]
+            pts[:, plan["feet"]] = base[:, plan["feet"]] + (end[:, fc] - a0[:, fc])
+        classes = plan["classes"] if track is None else plan["classes"][np.asarray(track, int)]
+        if not len(classes):
+            return np.zeros((k, 0, 3, 3))
+        table = np.empty((k, 1 + 2 * n_chains, 3, 3))
+        table[:, 0] = np.eye(3)
+        table[:, 1:1 + n_chains] = a1
+        table[:, 1 + n_chains:] = a2 @ a1
+        return table[:, classes]
+
+
+# ----------------------------------------------------------------------------------------------------
+# Inverse FK in closed form, component-major: (3, 3, ...) matrices and (3, ...) vectors whose components
+# are contiguous runs (a few calls on long runs instead of many on 3x3 blocks).
+
+
+def _cm_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Products of component-major 3x3 matrices (3, 3, n)."""
+    return np.einsum("ikn,kjn->ijn", a, b)
+
+
+def _cm_apply(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Component-major 3x3 matrices (3, 3, n) applied to vectors (3, n)."""
+    return np.einsum("ikn,kn->in", a, v)
+
+
+#: The adjugate of a 3x3 matrix (a, b, c, d, e, f, g, h, i) row by row, ``m[P] * m[Q] - m[R] * m[S]``
+#: (:func:`.vec.inverse3`'s terms).
+_ADJ = np.array([[4, 2, 1, 5, 0, 2, 3, 1, 0], [8, 7, 5, 6, 8, 3, 7, 6, 4],
+                 [5, 1, 2, 3, 2, 0, 4, 0, 1], [7, 8, 4, 8, 6, 5, 6, 7, 3]])
+
+
+def _cm_inverse(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses (9, n) of 3x3 matrices (9, n) (rows of components) by the adjugate, and the
+    determinants (n,)."""
+    p, q, r, s = _ADJ
+    adj = m[p] * m[q] - m[r] * m[s]
+    det = m[0] * adj[0] + m[1] * adj[3] + m[2] * adj[6]
+    adj /= det
+    return adj, det
+
+
+#: Blender's ``mat3_normalized_to_quat`` by the largest of 4 w^2, 4 x^2, 4 y^2, 4 z^2: which of
+#: ``(4 w x, 4 w y, 4 w z, 4 x y, 4 x z, 4 y z) / s4`` and ``s4 / 4`` (index 6) are w, x, y, z.
+_QUAT_BRANCHES = ((6, 0, 1, 2), (0, 6, 3, 4), (1, 3, 6, 5), (2, 4, 5, 6))
+#: The rows ``m21 - m12, m02 - m20, m10 - m01, m01 + m10, m02 + m20, m12 + m21`` of components (9,).
+_QUAT_PAIRS = np.zeros((6, 9))
+for _row, (_a, _b, _sign) in enumerate(((7, 5, -1), (2, 6, -1), (3, 1, -1), (1, 3, 1), (2, 6, 1), (5, 7, 1))):
+    _QUAT_PAIRS[_row, _a], _QUAT_PAIRS[_row, _b] = 1.0, _sign
+
+
+def _cm_quaternions(m: np.ndarray) -> np.ndarray:
+    """(4, n) unit quaternions (w >= 0) of rotation matrices (9, n) (rows of components), as
+    :func:`.rotations.matrices_to_quaternions` computes them (every matrix by the branch of its largest
+    component: w's for most, the others' on the few where they are larger)."""
+    m00, m11, m22 = m[0], m[4], m[8]
+    sq = np.array([1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22, 1.0 - m00 + m11 - m22,
+                   1.0 - m00 - m11 + m22])
+    big = np.argmax(sq, axis=0)
+    s4 = 2.0 * np.sqrt(np.maximum(sq[0], 1e-300))       # 4 * the largest component, w's branch first
+    vals = np.empty((7, m.shape[1]))
+    vals[:6] = _QUAT_PAIRS @ m                          # each a sum or difference of two (exact)
+    q = np.empty((4, m.shape[1]))
+    q[0] = 0.25 * s4
+    q[1:] = vals[:3] / s4
+    if big.any():
+        for branch in range(1, 4):
+            rows = np.flatnonzero(big == branch)
+            if len(rows):
+                s4r = 2.0 * np.sqrt(np.maximum(sq[branch, rows], 1e-300))
+                vals[6, rows] = 0.25 * s4r
+                for c, v in enumerate(_QUAT_BRANCHES[branch]):
+                    q[c, rows] = vals[v, rows] if v == 6 else vals[v, rows] / s4r
+    q /= np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    q[:, q[0] < 0.0] *= -1.0
+    return q
+
+
+def _basis_channels(rot: np.ndarray, heads: np.ndarray, at: np.ndarray, par: np.ndarray,
+                    offset_rot: np.ndarray, offset_loc: np.ndarray, connected: np.ndarray
+                    ) -> tuple[np.ndarray, ...]:
+    """Location (F, C, 3), rotation (F, C, 4) and scale (F, C, 3) channels of C fully inheriting bones
+    (inverse FK, Blender's ``BKE_armature_mat_pose_to_bone`` and ``mat4_to_loc_rot_size``: the basis is
+    ``inverse(parent @ offset) @ matrix``).  ``rot`` (3, 3, F, N) and ``heads`` (3, F, N) are the
+    armature-space orientations and heads of N bones (component-major), ``at`` (C,) the bones' among them
+    and ``par`` (C,) their parents' (-1: a root); ``offset_rot`` (3, 3, 1, C) and ``offset_loc`` (3, 1, C)
+    the rest offsets (component-major), ``connected`` the positions (of C) of connected bones."""
+    f, c = rot.shape[2], len(at)
+    r, t = rot, heads
+    roots = np.flatnonzero(par < 0)
+    rp, tp = r[..., par], t[..., par]
+    if len(roots):
+        rp[..., roots] = np.eye(3)[:, :, None, None]
+        tp[..., roots] = 0.0
+    n = f * c
+    r, t = r[..., at].reshape(3, 3, n), t[..., at].reshape(3, n)
+    rp, tp = rp.reshape(3, 3, n), tp.reshape(3, n)
+    # The parent transform ``parent @ offset`` (a root's: its offset) and its inverse.
+    x3 = _cm_mul(rp, np.broadcast_to(offset_rot, (3, 3, f, c)).reshape(3, 3, n))
+    xt = _cm_apply(rp, np.broadcast_to(offset_loc, (3, f, c)).reshape(3, n)) + tp
+    inv = _cm_inverse(x3.reshape(9, n))[0].reshape(3, 3, n)
+    basis = _cm_mul(inv, r).reshape(9, n)
+    loc = _cm_apply(inv, t - xt).reshape(3, f, c)
+    loc[..., connected] = 0.0                                       # Blender ignores a connected location
+    # mat4_to_loc_rot_size: the columns' lengths, negated for a flipped basis; the rotation of the rest.
+    sq = basis * basis
+    scale = np.sqrt(sq[0:3] + sq[3:6] + sq[6:9])
+    p, q, r_, s_ = _ADJ[:, [0, 3, 6]]
+    neg = np.einsum("kn,kn->n", basis[:3], basis[p] * basis[q] - basis[r_] * basis[s_]) < 0.0
+    scale[:, neg] *= -1.0
+    basis = basis.reshape(3, 3, n)
+    basis /= np.where(scale == 0.0, 1.0, scale)
+    quat = _cm_quaternions(basis.reshape(9, n))
+    return (loc.transpose(1, 2, 0), quat.reshape(4, f, c).transpose(1, 2, 0),
+            scale.reshape(3, f, c).transpose(1, 2, 0))

@@ -43,7 +43,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_banded
+from scipy.linalg import LinAlgError
+from scipy.linalg.lapack import dgtsv
 
 from .anticipation import AnticipationPoses, clamp_into_polygon, com_weights, foot_point_indices
 from .contact import padded_margins, support_polygons
@@ -120,14 +121,13 @@ def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Spherical interpolation of unit quaternions (..., 4) with weights broadcast over (...).
 
     ``q0``, ``q1`` and ``w`` broadcast against each other (a single quaternion, or one per bone, is
-    normalised once, not once per frame)."""
-    q0 = _unit_quaternions(q0)
-    q1 = _unit_quaternions(q1)
+    measured once, not once per frame).  The quaternions are unit (to rounding: every one this module
+    interpolates is a product of unit quaternions); the result is normalised."""
+    q0 = np.asarray(q0, float)
+    q1 = np.asarray(q1, float)
     dot = np.einsum("...i,...i->...", q0, q1)
-    flip = dot < 0              # the shorter way round: q1 negated (in its weight below)
-    dot = np.abs(dot)
     w = np.asarray(w, float)
-    theta = np.arccos(np.minimum(dot, 1.0))
+    theta = np.arccos(np.minimum(np.abs(dot), 1.0))
     s = np.sin(theta)
     small = s < 1e-6
     if small.any():
@@ -136,7 +136,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     else:
         a = np.sin((1.0 - w) * theta) / s
         b = np.sin(w * theta) / s
-    b = np.where(flip, -b, b)
+    b = np.where(dot < 0, -b, b)    # the shorter way round: q1 negated
     return _unit_quaternions(a[..., None] * q0 + b[..., None] * q1)
 
 
@@ -243,24 +243,21 @@ def _time_warp(frames: np.ndarray, segs: list[Segment]) -> np.ndarray:
     return out
 
 
-def _sample(values: np.ndarray, at: np.ndarray, rotations: bool = False) -> np.ndarray:
-    """``values`` (W, ...) of the window's frames at fractional window indices ``at`` (W,): linear
-    between frames, or slerped for unit quaternions."""
-    i0 = np.clip(np.floor(at).astype(int), 0, len(values) - 1)
-    i1 = np.minimum(i0 + 1, len(values) - 1)
-    f = at - i0
+def _bracket(at: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frames either side (window indices ``i0``, ``i1``) of fractional window indices ``at`` in a
+    window of ``n`` frames, and the fractions ``f`` between them."""
+    i0 = np.clip(np.floor(at).astype(int), 0, n - 1)
+    return i0, np.minimum(i0 + 1, n - 1), at - i0
+
+
+def _sample(values: np.ndarray, at: np.ndarray | tuple, rotations: bool = False) -> np.ndarray:
+    """``values`` (W, ...) of the window's frames at fractional window indices ``at`` (W,) (or their
+    :func:`_bracket`): linear between frames, or slerped for unit quaternions."""
+    i0, i1, f = at if isinstance(at, tuple) else _bracket(at, len(values))
     if rotations:
         return slerp(values[i0], values[i1], np.broadcast_to(f.reshape((-1,) + (1,) * (values.ndim - 2)),
                                                              values[i0].shape[:-1]))
     return values[i0] + f.reshape((-1,) + (1,) * (values.ndim - 1)) * (values[i1] - values[i0])
-
-
-def _sample_rows(values: np.ndarray, at: np.ndarray, rows: np.ndarray, rotations: bool = False) -> np.ndarray:
-    """``values`` (W, ...) with the rows ``rows`` replaced by :func:`_sample` at ``at[rows]``."""
-    out = values.copy()
-    if len(rows):
-        out[rows] = _sample(values, at[rows], rotations)
-    return out
 
 
 def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarray], held: np.ndarray,
@@ -268,34 +265,48 @@ def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarra
                   rotations: bool = False) -> np.ndarray:
     """Every frame's value (W, ...) of the displacement map (Section V-A, Fig. 6).
 
-    Toward the keys: the mocap in warped time (``warped``, :func:`_time_warp`) displaced by the keys'
-    displacements ``disp`` (key -> its displacement from the mocap at the time its frame shows; none
-    for the mocap keys) interpolated with the eased weights ``w``; the hold: ``held`` (one value, or
-    one per frame); the return: from ``held`` to the mocap ``now``.  Points are added and interpolated
-    linearly, unit quaternions (``rotations``) multiplied on the right and slerped.
+    Toward the keys: the mocap in warped time (``warped``, :func:`_time_warp`, on those frames only, in
+    order) displaced by the keys' displacements ``disp`` (key -> its displacement from the mocap at the
+    time its frame shows; none for the mocap keys) interpolated with the eased weights ``w``; the hold:
+    ``held`` (one value, or one per frame); the return: from ``held`` to the mocap ``now``.  Points are
+    added and interpolated linearly, unit quaternions (``rotations``) multiplied on the right and slerped.
+    The segments toward the keys are blended in one batch, each frame between its own segment's two
+    displacements.
     """
     out = np.empty_like(now)
     ident = np.zeros(now.shape[1:])
     if rotations:
         ident[..., 0] = 1.0
+    per_frame = np.ndim(held) == now.ndim
+    tail = (1,) * (now.ndim - (2 if rotations else 1))
+    toward = [i for i, sg in enumerate(segs) if sg.kind not in ("hold", "return")]
+    m = np.isin(seg_idx, toward)
+    if m.any():
+        present = [i for i in toward if np.any(seg_idx == i)]
+        if len(present) == 1:       # one pair of keys for every frame (broadcast)
+            da, db = disp.get(ends_of[present[0]], ident), disp.get(ends_of[present[0] + 1], ident)
+        else:                       # each frame's own segment's pair
+            at = np.searchsorted(toward, seg_idx[m])
+            da = np.stack([disp.get(ends_of[i], ident) for i in toward])[at]
+            db = np.stack([disp.get(ends_of[i + 1], ident) for i in toward])[at]
+        wm = w[m].reshape((-1,) + tail)
+        if rotations:
+            out[m] = quaternion_multiply(warped, slerp(da, db, np.broadcast_to(wm, warped.shape[:-1])))
+        else:
+            out[m] = warped + da + wm * (db - da)
     for i, sg in enumerate(segs):
+        if sg.kind not in ("hold", "return"):
+            continue
         m = seg_idx == i
         if not m.any():
             continue
-        wm = w[m].reshape((-1,) + (1,) * (now.ndim - (2 if rotations else 1)))
-        h = held[m] if np.ndim(held) == now.ndim else held        # (slerp broadcasts a single value)
+        h = held[m] if per_frame else held        # (slerp broadcasts a single value)
         if sg.kind == "hold":
             out[m] = h
-        elif sg.kind == "return":
+        else:
+            wm = w[m].reshape((-1,) + tail)
             out[m] = slerp(h, now[m], np.broadcast_to(wm, now[m].shape[:-1])) if rotations else \
                 h + wm * (now[m] - h)
-        else:
-            da = disp.get(ends_of[i], ident)
-            db = disp.get(ends_of[i + 1], ident)
-            if rotations:
-                out[m] = quaternion_multiply(warped[m], slerp(da, db, wm))      # one pair of keys per bone
-            else:
-                out[m] = warped[m] + da + wm * (db - da)
     return out
 
 
@@ -325,15 +336,18 @@ def _foot_track(seg_idx: np.ndarray, w: np.ndarray, segs: list[Segment], ends_of
         return tracks[name, kind]
 
     # Each frame's two tracks (its segment's first and last key's), then one blend for all frames.
-    a, b = np.empty_like(moc), np.empty_like(moc)
+    which: list[tuple[str, str]] = []           # the distinct tracks, and each segment's two of them
+    pair = np.zeros((len(segs), 2), int)
     for i, sg in enumerate(segs):
-        m = seg_idx == i
-        if not m.any():
-            continue
-        names = (ends_of[i], ends_of[i + 1])
         approach = sg.kind in ("to_startle", "to_sustained")
-        ka, kb = (DISPLACED if approach and n == "sus" else KEY_KIND[n] for n in names)
-        a[m], b[m] = track(names[0], ka)[m], track(names[1], kb)[m]
+        for j, n in enumerate((ends_of[i], ends_of[i + 1])):
+            t = (n, DISPLACED if approach and n == "sus" else KEY_KIND[n])
+            if t not in which:
+                which.append(t)
+            pair[i, j] = which.index(t)
+    stacked = np.stack([track(*t) for t in which])                 # (T, W, ...)
+    rows = np.arange(len(moc))
+    a, b = stacked[pair[seg_idx, 0], rows], stacked[pair[seg_idx, 1], rows]
     if rotations:
         return slerp(a, b, np.broadcast_to(w.reshape((-1,) + (1,) * (moc.ndim - 2)), a.shape[:-1]))
     return a + w.reshape((-1,) + (1,) * (moc.ndim - 1)) * (b - a)
@@ -463,12 +477,14 @@ class _Passes:
     normal: np.ndarray
 
 
-def _passes(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, reach: np.ndarray) -> _Passes:
+def _passes(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, reach: np.ndarray,
+            bounds: np.ndarray | None = None) -> _Passes:
     """Where the hands (``target`` (W, S, 3), on straight paths within each blend segment) pass their
     shoulders (``root`` (W, S, 3)) closest, and how close: the distance ``delta`` of the shoulder from
     the path on the frame the hand is nearest it, against :data:`PASS_NEAR` of the arm's length
-    ``reach`` (S,).  Segments of fewer than three frames, or with a path of no length, never count."""
-    bounds = _segment_bounds(seg_idx)
+    ``reach`` (S,).  Segments of fewer than three frames, or with a path of no length, never count.
+    ``bounds``: :func:`_segment_bounds` of ``seg_idx``, where the caller has it."""
+    bounds = _segment_bounds(seg_idx) if bounds is None else bounds
     first, last = bounds[:, 0], bounds[:, 1]
     line = target[last] - target[first]                             # (G, S, 3)
     line_n = np.linalg.norm(line, axis=-1)
@@ -489,7 +505,7 @@ def _passes(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, reach: np
 
 
 def _sweep_swivel(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, w: np.ndarray,
-                  reach: np.ndarray) -> _Sweep:
+                  reach: np.ndarray, bounds: np.ndarray | None = None) -> _Sweep:
     """Where the elbows turn to while the hands pass their shoulders on straight paths (Section V-A-1).
 
     On a straight path passing the shoulder (``root`` (W, S, 3), a side per column) at a distance
@@ -501,9 +517,9 @@ def _sweep_swivel(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, w: 
     elbows whipped round with it at 2400 deg/s).  Returns a :class:`_Sweep`: per frame, weights and unit
     normals, and per segment of three frames or more, whether the hand passes and its closest pass.  The
     weight grows as ``delta / reach`` ((S,) arm lengths) falls through :data:`PASS_NEAR` and is
-    ``4 w (1 - w)`` of that over the segment: nothing on the keys.
+    ``4 w (1 - w)`` of that over the segment: nothing on the keys.  ``bounds`` as :func:`_passes` has it.
     """
-    ps = _passes(root, target, seg_idx, reach)
+    ps = _passes(root, target, seg_idx, reach, bounds)
     on = ps.active[ps.seg]                                           # (W, S)
     axis = unit((target - root).reshape(-1, 3)).reshape(target.shape)
     n = ps.normal[ps.seg]
@@ -549,7 +565,7 @@ _BEND_GRID = np.linspace(0.0, 1.0, PACE_BEND_SAMPLES)
 
 
 def _hand_pace(root: np.ndarray, start: np.ndarray, end: np.ndarray, seg_idx: np.ndarray, w: np.ndarray,
-               bones: np.ndarray) -> np.ndarray:
+               bones: np.ndarray, bounds: np.ndarray | None = None) -> np.ndarray:
     """(W, S) how far along its straight line each hand is on each frame (Section V-A-1): 0 on ``start``,
     1 on ``end`` ((W, S, 3), each frame's segment's key positions).
 
@@ -568,12 +584,12 @@ def _hand_pace(root: np.ndarray, start: np.ndarray, end: np.ndarray, seg_idx: np
     (the normal equations are tridiagonal).  The hand keeps its line and its keys (0 and 1 at the
     segment's ends, with zero slope in time where ``w`` has it); the pace is blended with the even one by
     how close the line passes (``amount``, as :func:`_sweep_swivel` leans the elbow).  ``bones`` (S, 2):
-    each arm's upper and lower bone lengths.
+    each arm's upper and lower bone lengths; ``bounds`` as :func:`_passes` has it.
     """
     reach = bones.sum(axis=1)
     d = end - start
     out = np.broadcast_to(w[:, None], d.shape[:2]).copy()
-    ps = _passes(root, start + w[:, None, None] * d, seg_idx, reach)
+    ps = _passes(root, start + w[:, None, None] * d, seg_idx, reach, bounds)
     g, j = np.nonzero(ps.active)
     rows = len(g)
     if not rows:
@@ -589,13 +605,14 @@ def _hand_pace(root: np.ndarray, start: np.ndarray, end: np.ndarray, seg_idx: np
     # The bend tabulated over 0..reach (piecewise linear: its slope is the table's, bounded where the
     # arm folds or stretches fully).
     scale = (nb - 1) / reach[j][:, None]
-    table = _arm_bend(_BEND_GRID * reach[j][:, None], bones[j, :1], bones[j, 1:])      # (R, NB)
+    sides, side_of = np.unique(j, return_inverse=True)           # (R, NB), the rows of one arm alike
+    table = _arm_bend(_BEND_GRID * reach[sides][:, None], bones[sides, :1], bones[sides, 1:])[side_of]
     rr = np.arange(rows)[:, None]
 
-    def state(u: np.ndarray) -> tuple:
+    def state(u: np.ndarray, slopes: bool = True) -> tuple:
         """The arm's state on paces ``u`` (R, N): its steps from sample to sample (R, N-1, 4) (the
         axis's and the bend's) and the pace's (R, N-1), their energies (R,), and the state's slopes in
-        ``u`` (R, N, 4)."""
+        ``u`` (R, N, 4; None without ``slopes``)."""
         p = rel0 + u[..., None] * dd
         r = np.sqrt(np.einsum("rnk,rnk->rn", p, p))
         inv = 1.0 / np.maximum(r, 1e-300)
@@ -607,17 +624,19 @@ def _hand_pace(root: np.ndarray, start: np.ndarray, end: np.ndarray, seg_idx: np
         k = x.astype(int)
         h0, h1 = table[rr, k], table[rr, k + 1]
         f[..., 3] = h0 + (x - k) * (h1 - h0)
-        jac[..., :3] = (dd - f[..., :3] * dr[..., None]) * inv[..., None]
-        jac[..., 3] = (h1 - h0) * scale * dr
+        if slopes:
+            jac[..., :3] = (dd - f[..., :3] * dr[..., None]) * inv[..., None]
+            jac[..., 3] = (h1 - h0) * scale * dr
         rf, ru = f[:, 1:] - f[:, :-1], u[:, 1:] - u[:, :-1]
-        return rf, ru, np.einsum("rnk,rnk->r", rf, rf) + a2[:, 0] * np.einsum("rn,rn->r", ru, ru), jac
+        return (rf, ru, np.einsum("rnk,rnk->r", rf, rf) + a2[:, 0] * np.einsum("rn,rn->r", ru, ru),
+                jac if slopes else None)
 
     m = n - 2                                       # the unknowns: each row's inner samples
     u = np.broadcast_to(grid, (rows, n)).copy()
     st = state(u)
     damp = np.full((rows, 1), 1e-3)
     band = np.zeros((3, rows, m))
-    for _ in range(PACE_STEPS):
+    for it in range(PACE_STEPS):
         rf, ru, e, jac = st
         # The residuals are the steps; the gradient (halved) and the Gauss-Newton matrix of the inner
         # samples: diagonal 2 |J_k|^2, off-diagonal -J_k . J_k+1 (no coupling between rows).
@@ -627,13 +646,16 @@ def _hand_pace(root: np.ndarray, start: np.ndarray, end: np.ndarray, seg_idx: np
         off = -(np.einsum("rnk,rnk->rn", ji[:, :-1], ji[:, 1:]) + a2)
         band[0, :, 1:] = off
         band[2, :, :-1] = off
-        step = solve_banded((1, 1), band.reshape(3, -1), -grad.ravel(), check_finite=False).reshape(rows, m)
+        step = _tridiagonal_solve(band.reshape(3, -1), -grad.ravel()).reshape(rows, m)
         trial = u.copy()
         trial[:, 1:-1] = np.clip(u[:, 1:-1] + step, 0.0, 1.0)
         trial = np.maximum.accumulate(trial, axis=1)                      # never back along the line
-        st_t = state(trial)
+        last = it == PACE_STEPS - 1                 # (its state is not stepped from again: no slopes)
+        st_t = state(trial, slopes=not last)
         better = st_t[2] < e
-        if better.all():
+        if last:
+            u = np.where(better[:, None], trial, u)
+        elif better.all():
             u, st = trial, st_t
         elif better.any():
             u = np.where(better[:, None], trial, u)
@@ -647,6 +669,15 @@ def _hand_pace(root: np.ndarray, start: np.ndarray, end: np.ndarray, seg_idx: np
     inner = (wf > 0.0) & (wf < 1.0)
     out[frames, j[:, None]] = np.where(inner, wf + ps.amount[g, j][:, None] * (paced - wf), wf)
     return out
+
+
+def _tridiagonal_solve(band: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``scipy.linalg.solve_banded((1, 1), band, b)``: LAPACK's ``gtsv`` on the band's three diagonals
+    (what that calls for one band either side), without its argument checks."""
+    x, info = dgtsv(band[2, :-1], band[1], band[0, 1:], b)[3:]
+    if info > 0:
+        raise LinAlgError("singular matrix")
+    return x
 
 
 def _lean_elbow(pole: np.ndarray, axis: np.ndarray, sweep: _Sweep) -> np.ndarray:
@@ -721,7 +752,8 @@ def _spread(corr: np.ndarray, radius: int) -> np.ndarray:
     return np.stack([np.convolve(pad[:, j], kernel, mode="valid") for j in range(corr.shape[1])], axis=1)
 
 
-def _even_forearm_twist(rig: PointRig, state, seg_idx: np.ndarray, w: np.ndarray) -> None:
+def _even_forearm_twist(rig: PointRig, state, seg_idx: np.ndarray, w: np.ndarray,
+                        bounds: np.ndarray | None = None) -> None:
     """Even out the twist of the re-solved forearms about their own axes in ``state`` (Section V-A-1).
 
     The arm's IK turns the upper arm and then the forearm onto their new directions by shortest arcs;
@@ -730,7 +762,8 @@ def _even_forearm_twist(rig: PointRig, state, seg_idx: np.ndarray, w: np.ndarray
     back.  Within each blend segment the forearm is turned about its axis so that its twist changes
     evenly with the segment's eased weight ``w`` (W,) instead: by the twist the IK gives it over the
     whole segment, spread like the blend.  Its direction, and everything on the keys (the segment
-    ends), stay as they are; the hand turns with it.  Both arms at once.
+    ends), stay as they are; the hand turns with it.  Both arms at once.  ``bounds``: the segments'
+    (:func:`_segment_bounds`), where the caller has them.
     """
     fores = [rig.arm[s][1] for s in SIDES if int(rig.skel.parents[rig.arm[s][1]]) in rig.slot]
     if not fores:
@@ -750,7 +783,7 @@ def _even_forearm_twist(rig: PointRig, state, seg_idx: np.ndarray, w: np.ndarray
     twist = np.concatenate([np.zeros((1, len(fores))), twist])
     twist = (twist + np.pi) % (2.0 * np.pi) - np.pi                       # about the bones' Y
     # Each segment's twist summed from its first frame ((G, L) runs of frames, padded with nothing).
-    bounds = _segment_bounds(seg_idx)
+    bounds = _segment_bounds(seg_idx) if bounds is None else bounds
     span = np.arange(int((bounds[:, 1] - bounds[:, 0]).max()) + 1)
     frames = bounds[:, :1] + span                                         # (G, L)
     inside = frames <= bounds[:, 1:]
@@ -878,7 +911,10 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
                          f"({t.ret:.1f})")
     frames = frames_all[sel]
     k = len(frames)
-    win_world = world[sel[0]:sel[-1] + 1] if sel[-1] - sel[0] + 1 == len(sel) else world[sel]   # a view
+    first = int(sel[0])
+    if sel[-1] - first + 1 == len(sel):
+        sel = slice(first, int(sel[-1]) + 1)           # the window's frames are a run: views, not copies
+    win_world = world[sel]
 
     def index_of(frame: float) -> int:
         return int(np.argmin(np.abs(frames_all - frame)))
@@ -921,51 +957,53 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     key_loc = {n: p.location[0] for n, p in key_pose.items()}
     wi = np.interp(_time_warp(frames, segs), frames, np.arange(k))   # window index of the warped time
     at_keys = np.array([wi[key_index[n]] for n in names])            # ... on each key's frame
+    toward = np.flatnonzero(np.isin(kinds, ("to_startle", "to_sustained")))  # where it shows warped time
+    at_keys, at_toward = _bracket(at_keys, k), _bracket(wi[toward], k)
     q_keys = _sample(q_clip, at_keys, True)
     l_keys = _sample(l_clip, at_keys)
     disp_rot = {n: quaternion_multiply(quat_conj(q_keys[i]), key_rot[n]) for i, n in enumerate(names)}
     disp_loc = {n: key_loc[n] - l_keys[i] for i, n in enumerate(names)}
     # The warped time is only shown on the way to the keys (:func:`_warped_blend`).
-    toward = np.flatnonzero(np.isin(kinds, ("to_startle", "to_sustained")))
-    rot = _warped_blend(_sample_rows(q_clip, wi, toward, True), q_clip, disp_rot, key_rot["sus"], seg_idx, w,
-                        segs, ends_of, True)
-    loc = _warped_blend(_sample_rows(l_clip, wi, toward), l_clip, disp_loc, key_loc["sus"], seg_idx, w, segs,
+    rot = _warped_blend(_sample(q_clip, at_toward, True), q_clip, disp_rot, key_rot["sus"], seg_idx, w, segs,
+                        ends_of, True)
+    loc = _warped_blend(_sample(l_clip, at_toward), l_clip, disp_loc, key_loc["sus"], seg_idx, w, segs,
                         ends_of)
-    # The feet: the bones below the ankle by their local rotations (both feet's toes at once), the ankle
-    # bone by its orientation (which the legs' IK keeps), set after the blended pose's forward
-    # kinematics (one batch with the key poses', which the ankles' tracks need).
-    toes = [skel.index(n) for s in SIDES for n in model.role_map.get(f"toe_{s}") or []]
-    toe_steps = [steps[s] for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []]
-    q_t = _foot_track(seg_idx, w, segs, ends_of, q_clip[:, toes], {n: q[toes] for n, q in key_rot.items()},
-                      key_index, rotations=True)
-    rot[:, toes] = _follow_steps(q_t, q_clip[:, toes], key_rot["sus"][toes], toe_steps, w_ret, k_sus, True)
-    both = [PoseChannels(frames.copy(), loc, _unit_quaternions(rot), clip.scale[sel].copy())]
-    both += [key_pose[n] for n in names]
-    all_world = world_matrices(skel, PoseChannels(*(np.concatenate([getattr(p, a)[:len(p) if i == 0 else 1]
-                                                                    for i, p in enumerate(both)])
-                                                    for a in ("frames", "location", "rotation", "scale"))))
-    blended, bworld = both[0], all_world[:k]
-    key_world = {n: all_world[k + i] for i, n in enumerate(names)}
+    # The feet: the bones below the ankle by their local rotations, the ankle bone by its orientation
+    # (which the legs' IK keeps), both feet's in one batch (the key poses' forward kinematics first, for
+    # the ankles' keys); the orientations are set after the blended pose's forward kinematics.
     obj = skel.object_matrix
     obj_inv = affine_inverse(obj)
+    key_world = dict(zip(names, world_matrices(skel, PoseChannels(*(
+        np.concatenate([getattr(key_pose[n], a)[:1] for n in names])
+        for a in ("frames", "location", "rotation", "scale")))), strict=True))
+    toes = [skel.index(n) for s in SIDES for n in model.role_map.get(f"toe_{s}") or []]
     ankles = [skel.index(model.role_map[f"ankle_{s}"][0]) for s in SIDES]
-    q_a = _arm_rotations(obj_inv, np.concatenate([win_world[:, ankles], all_world[k:, ankles]]))
-    moc_a = q_a[:k]
-    keys_a = {n: q_a[k + i] for i, n in enumerate(names)}
-    q_a = _foot_track(seg_idx, w, segs, ends_of, moc_a, keys_a, key_index, rotations=True)
-    q_a = _follow_steps(q_a, moc_a, keys_a["sus"], [steps[s] for s in SIDES], w_ret, k_sus, True)
-    _orient_subtree(bworld, skel, ankles, quaternions_to_matrices(q_a), obj, obj_inv)
+    q_a = _arm_rotations(obj_inv, np.concatenate([win_world[:, ankles], np.stack([key_world[n][ankles]
+                                                                                  for n in names])]))
+    moc_f = np.concatenate([q_clip[:, toes], q_a[:k]], axis=1)            # (W, toes + ankles, 4)
+    keys_f = {n: np.concatenate([key_rot[n][toes], q_a[k + i]]) for i, n in enumerate(names)}
+    q_f = _foot_track(seg_idx, w, segs, ends_of, moc_f, keys_f, key_index, rotations=True)
+    foot_steps = [steps[s] for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []]
+    q_f = _follow_steps(q_f, moc_f, keys_f["sus"], foot_steps + [steps[s] for s in SIDES], w_ret, k_sus, True)
+    rot[:, toes] = q_f[:, :len(toes)]
+    blended = PoseChannels(frames.copy(), loc, _unit_quaternions(rot), np.array(clip.scale[sel]))
+    bworld = world_matrices(skel, blended)
+    _orient_subtree(bworld, skel, ankles, quaternions_to_matrices(q_f[:, len(toes):]), obj, obj_inv)
 
     # ---- 2. The points of the blended pose, of the mocap and of the keys.
-    rig = PointRig(skel, model.role_map, bworld, model.point_rig_attachments(bworld[0]))
-    layout = _point_layout(rig, model)
-    rig.frame_positions[:] = _frame_points(layout, bworld)   # attached points ride their bones
-    rig.positions = rig.frame_positions[0]
+    layout = None
+
+    def points(rig: PointRig) -> np.ndarray:        # attached points ride their bones on every frame
+        nonlocal layout
+        layout = _point_layout(rig, model)
+        return _frame_points(layout, bworld)
+
+    rig = PointRig(skel, model.role_map, bworld, model.point_rig_attachments(bworld[0]), points=points)
     bpts = rig.frame_positions
     moc_pts = _frame_points(layout, win_world)
     # The mocap keys are the mocap at the (fractional) recognition and return times; the frame before
     # the window and the key poses' points in one batch.
-    singles = _frame_points(layout, np.stack([world[max(sel[0] - 1, 0)]] + [key_world[n] for n in names]))
+    singles = _frame_points(layout, np.stack([world[max(first - 1, 0)]] + [key_world[n] for n in names]))
     before = singles[0]
     f_rec = float(np.clip(t.recognize - frames[0] + 1.0, 0.0, 1.0))     # 1: on the window's first frame
     f_ret = float(np.interp(t.ret, frames, np.arange(k)))
@@ -980,7 +1018,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     dist = {}
     for s in SIDES:
         a = key_pts["rec"][rig.role_point(f"ankle_{s}")]
-        dist[s] = np.linalg.norm((a - com_rec)[:2]) - (1e3 if planted[s][sel[0]] else 0.0)
+        dist[s] = np.linalg.norm((a - com_rec)[:2]) - (1e3 if planted[s][first] else 0.0)
     support = min(dist, key=dist.get)
     other = "r" if support == "l" else "l"
 
@@ -988,8 +1026,8 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     # root and COM_des); the ankles as the feet are; straight lines between the keys for the wrists.
     p_keys = _sample(moc_pts, at_keys)
     disp_pts = {n: key_pts[n] - p_keys[i] for i, n in enumerate(names)}
-    paths = _warped_blend(_sample_rows(moc_pts, wi, toward), moc_pts, disp_pts, key_pts["sus"], seg_idx, w,
-                          segs, ends_of)
+    paths = _warped_blend(_sample(moc_pts, at_toward), moc_pts, disp_pts, key_pts["sus"], seg_idx, w, segs,
+                          ends_of)
     a_pts = [rig.role_point(f"ankle_{s}") for s in SIDES]
     pa = _foot_track(seg_idx, w, segs, ends_of, moc_pts[:, a_pts], {n: p[a_pts] for n, p in key_pts.items()},
                      key_index)
@@ -1008,7 +1046,9 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     ends = np.stack([key_pts[n][w_pts] for n in ends_of[1:]])[seg_idx]
     # Each hand on its straight line, paced by the arm's turn where the line passes close to the shoulder.
     shoulders = bpts[:, [rig.role_point(f"shoulder_{s}") for s in SIDES]] + root_shift[:, None]
-    pace = _hand_pace(shoulders, starts, ends, seg_idx, w, np.array([rig.arm_lengths[s] for s in SIDES]))
+    bounds = _segment_bounds(seg_idx)          # (G, 2) each blend segment's first and last frame
+    pace = _hand_pace(shoulders, starts, ends, seg_idx, w, np.array([rig.arm_lengths[s] for s in SIDES]),
+                      bounds)
     wrists = np.where(after[:, None, None], moc_pts[:, w_pts], starts + pace[..., None] * (ends - starts))
     wrist_t = {s: wrists[:, j] for j, s in enumerate(SIDES)}
 
@@ -1052,16 +1092,17 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     # toward the normal of the sweep, where they can stay while the axes turn.
     arms = [list(chains).index("arm") * len(SIDES) + j for j in range(len(SIDES))]
     sweep = _sweep_swivel(moved_root[:, arms], wrists, seg_idx, w,
-                          np.array([sum(rig.arm_lengths[s]) for s in SIDES]))
+                          np.array([sum(rig.arm_lengths[s]) for s in SIDES]), bounds)
     pole[:, arms] = _lean_elbow(pole[:, arms], unit(wrists - moved_root[:, arms]), sweep)
     poles = {c: {s: pole[:, i * len(SIDES) + j] for j, s in enumerate(SIDES)} for i, c in enumerate(chains)}
     no_swivel = {s: np.zeros(k) for s in SIDES}
 
+    chains_at = rig.chain_evaluator(k, wrist_targets=wrist_t, swivels=no_swivel, arm_poles=poles["arm"],
+                                    ankle_targets=ankle_t, leg_poles=poles["leg"], outward=False)
+
     def evaluate(shift_xy: np.ndarray, points_only: bool = False):
         # ``points_only``: no bone's rotation delta kept (track nothing), for a state only measured.
-        return rig.evaluate(k, pelvis_offset=offset(shift_xy), wrist_targets=wrist_t, swivels=no_swivel,
-                            arm_poles=poles["arm"], fix_feet=True, ankle_targets=ankle_t, outward=False,
-                            leg_poles=poles["leg"], track=np.zeros(0, int) if points_only else None)
+        return chains_at(offset(shift_xy), track=np.zeros(0, int) if points_only else None)
 
     # ---- 4. COM_des: the keys' COMs blended as the poses are, inside the support polygon until the
     # mocap first steps after the impact (from there the feet step as the mocap's do, and the COM moves
@@ -1069,14 +1110,25 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     # floor: the correction is spread over the neighbouring frames (the largest one near, then
     # smoothed), so the body does not jerk there; none on the key poses, faded in and out at the ends.
     state = evaluate(np.zeros((k, 2)), points_only=True)
-    des = np.einsum("n,knj->kj", weights, paths)
+    des = weights @ paths
     max_h = CONTACT_HEIGHT_M / mpu
-    polys, n_poly = _polygons({s: state.points[:, fidx[s]] for s in SIDES}, ground, max_h)
     clamp_until = min([st.a0 + 1 for st in steps.values() if st is not None], default=k)
-    margin = padded_margins(des[:, :2], polys, n_poly)
+    # A foot the mocap lifts for good (no landing before the return) hangs from its leg after the balance
+    # (see below): on those frames the support polygons are the balanced pose's, here only the others'
+    # (and those of the frames COM_des is kept inside).
+    hung = np.zeros(k, bool)
+    for s in SIDES:
+        if steps[s] is None:
+            hung |= stance[s] < 1.0
+    rows = ~hung | (np.arange(k) < clamp_until)
+    polys, n_poly = _polygons({s: state.points[rows][:, fidx[s]] for s in SIDES}, ground, max_h)
+    if not rows.all():
+        polys, n_poly = _merge_polygons(np.zeros((k,) + polys.shape[1:]), np.zeros(k, int), rows, polys,
+                                        n_poly)
+    margin = padded_margins(des[:clamp_until, :2], polys[:clamp_until], n_poly[:clamp_until])
     corr = np.zeros((k, 2))
     for f in np.flatnonzero(~(margin >= SYNTH_MARGIN_M / mpu)):
-        if n_poly[f] >= 3 and f < clamp_until:
+        if n_poly[f] >= 3:
             corr[f] = clamp_into_polygon(des[f, :2], polys[f, :n_poly[f]], SYNTH_MARGIN_M / mpu) - des[f, :2]
     corr = _spread(corr, max(1, int(round(SPREAD_S * fps))))
     keyed = (kinds == "hold") | (np.arange(k) == k_sus)
@@ -1097,13 +1149,13 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     frac = float(weights @ carried)
     slope = np.full(k, frac)
     shift = np.zeros((k, 2))
-    r = np.einsum("n,knj->kj", weights, state.points)[:, :2] - des[:, :2]
+    r = (weights @ state.points)[:, :2] - des[:, :2]
     iterations = 0
     while np.max(np.abs(r)) * mpu >= BALANCE_TOL_M and iterations < BALANCE_ITERATIONS:
         step = -r / slope[:, None]
         shift += step
         state = evaluate(shift)
-        r_new = np.einsum("n,knj->kj", weights, state.points)[:, :2] - des[:, :2]
+        r_new = (weights @ state.points)[:, :2] - des[:, :2]
         ss = np.sum(step * step, axis=1)
         moved = ss > (1e-7 / mpu) ** 2
         secant = np.sum((r_new - r) * step, axis=1) / np.where(moved, ss, 1.0)
@@ -1112,16 +1164,16 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
         iterations += 1
     if iterations == 0:
         state = evaluate(shift)      # the first state was evaluated for its points only
-    _even_forearm_twist(rig, state, seg_idx, w)
+    _even_forearm_twist(rig, state, seg_idx, w, bounds)
     # A foot the mocap lifts for good (no landing before the return) hangs from its leg as the blend has
     # it while the mocap has it in the air: it turns with the re-solved shin.
-    hung = np.zeros(k, bool)
     for s in SIDES:
         if steps[s] is None:
             _hang_foot(rig, state, s, 1.0 - stance[s])
-            hung |= stance[s] < 1.0
-    com = np.einsum("n,knj->kj", weights, state.points)
-    pose = rig.to_channels(state, blended, i=None)
+    com = weights @ state.points
+    # The bones that moved rigidly with their parents keep the blend's channels: it is the rig's own pose
+    # there, except at the ankles, whose orientations were set after its forward kinematics.
+    pose = rig.to_channels(state, blended, i=None, keep=np.setdiff1d(rig.rigid_bones(state), ankles))
     feet_pts = {s: state.points[:, fidx[s]] for s in SIDES}
     if hung.any():       # the hung feet's frames: their polygons again
         redo, n_redo = _polygons({s: p[hung] for s, p in feet_pts.items()}, ground, max_h)
