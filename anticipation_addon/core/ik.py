@@ -21,6 +21,8 @@ root, or a pole along the axis.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -78,6 +80,68 @@ def _perpendicular(axis: np.ndarray, pole: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class ChainLengths:
+    """The length terms of two-bone chains (one per row): what :func:`two_bone_ik` derives from ``l1`` and
+    ``l2`` on every call, computed once for chains solved again and again (:func:`two_bone_ik_prepared`)."""
+
+    l1: np.ndarray
+    l2: np.ndarray
+    reach_max: np.ndarray   # l1 + l2
+    reach_min: np.ndarray   # |l1 - l2|
+    tol: np.ndarray         # round-off only: a met target is met to ~1e-12
+    diff: np.ndarray        # l1 - l2
+    folds: np.ndarray       # (l1 - l2)(l1 + l2), grouped so that nothing cancels catastrophically
+    stretch: np.ndarray     # where a folded-back clamped chain puts its mid joint along the axis
+
+    @classmethod
+    def of(cls, l1: np.ndarray, l2: np.ndarray) -> ChainLengths:
+        """The terms of chains with bone lengths ``l1`` and ``l2`` ((F,) each, taken as magnitudes)."""
+        l1, l2 = np.abs(np.asarray(l1, float)), np.abs(np.asarray(l2, float))
+        reach_max = l1 + l2
+        diff = l1 - l2
+        return cls(l1=l1, l2=l2, reach_max=reach_max, reach_min=np.abs(l1 - l2),
+                   tol=1e-12 * np.maximum(reach_max, 1e-12), diff=diff, folds=diff * reach_max,
+                   stretch=np.where(l1 >= l2, l1, -l1))
+
+
+def _circle(dist: np.ndarray, d: np.ndarray, safe_d: np.ndarray, reached: np.ndarray,
+            c: ChainLengths) -> tuple[np.ndarray, np.ndarray]:
+    """(along, radius): where the mid joint's circle is centred along the root->target axis, and its
+    radius, for targets at ``dist`` clamped to the reachable ``d``.  The radius is the triangle's height
+    over the root-end side, from Heron's formula (no cancellation near a straight chain); a clamped chain
+    is exactly straight: stretched (mid on the axis at l1) or folded back."""
+    along = (c.folds + d * d) / (2.0 * safe_d)
+    heron = (np.maximum(c.reach_max + d, 0.0) * np.maximum(c.reach_max - d, 0.0)
+             * np.maximum(d + c.diff, 0.0) * np.maximum(d - c.diff, 0.0))
+    radius = np.sqrt(heron) / (2.0 * safe_d)
+    along = np.minimum(np.maximum(along, -c.l1), c.l1)
+    radius = np.minimum(radius, c.l1)
+    on_axis = d <= 1e-12  # l1 == l2 folded onto the root: the mid joint is anywhere on a sphere
+    if on_axis.any():
+        along = np.where(on_axis, 0.0, along)
+        radius = np.where(on_axis, c.l1, radius)
+    straight = ~reached & ~on_axis
+    if straight.any():
+        along = np.where(straight, np.where(dist > c.reach_max, c.l1, c.stretch), along)
+        radius = np.where(straight, 0.0, radius)
+    return along, radius
+
+
+def _place(root: np.ndarray, target: np.ndarray, axis: np.ndarray, u: np.ndarray, dist: np.ndarray,
+           d: np.ndarray, reached: np.ndarray, along: np.ndarray, radius: np.ndarray,
+           swivel: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(mid, end) on the circle at ``swivel`` (None: 0) from the pole's side ``u``; a reachable target is
+    met exactly, an unreachable one is clamped along the root->target direction."""
+    if swivel is None:   # cos 0 = 1, and the sine's term, + 0, changes nothing
+        mid = root + along[:, None] * axis + radius[:, None] * u
+    else:
+        mid = root + along[:, None] * axis + (radius * np.cos(swivel))[:, None] * u \
+            + (radius * np.sin(swivel))[:, None] * cross3(axis, u)
+    end = target if reached.all() else np.where(reached[:, None], target, root + d[:, None] * axis)
+    return mid, end
+
+
 def two_bone_ik(
     root: np.ndarray,
     l1: float | np.ndarray,
@@ -110,8 +174,7 @@ def two_bone_ik(
             1 if pole is None else np.asarray(pole).reshape(-1, 3).shape[0])
     root = _as_frames(root, n, copy=False)       # read only; ``target`` is copied: it may be ``end``
     target = _as_frames(target, n)
-    l1 = np.abs(_as_frames(l1, n, None, copy=False))
-    l2 = np.abs(_as_frames(l2, n, None, copy=False))
+    c = ChainLengths.of(_as_frames(l1, n, None, copy=False), _as_frames(l2, n, None, copy=False))
     swivel = _as_frames(swivel, n, None, copy=False)
     pole = _as_frames(DEFAULT_POLE if pole is None else pole, n, copy=False)
 
@@ -125,39 +188,36 @@ def two_bone_ik(
         on_root = dist <= 1e-12
         if on_root.any():
             axis[on_root] = _unit(pole[on_root], fallback=np.array([0.0, 0.0, -1.0]))
+    reached = (dist <= c.reach_max + c.tol) & (dist >= c.reach_min - c.tol)
+    d = np.minimum(np.maximum(dist, c.reach_min), c.reach_max)
+    along, radius = _circle(dist, d, np.maximum(d, 1e-12), reached, c)
+    mid, end = _place(root, target, axis, _perpendicular(axis, pole), dist, d, reached, along, radius, swivel)
+    return mid, end, reached
 
-    reach_max = l1 + l2
-    reach_min = np.abs(l1 - l2)
-    tol = 1e-12 * np.maximum(reach_max, 1e-12)  # round-off only: a met target is met to ~1e-12
-    reached = (dist <= reach_max + tol) & (dist >= reach_min - tol)
-    d = np.minimum(np.maximum(dist, reach_min), reach_max)
-    safe_d = np.maximum(d, 1e-12)
 
-    # Distance along the axis from root to the circle's centre, and the circle's radius.  The radius is
-    # the triangle's height over the root-end side, from Heron's formula (no cancellation near a straight
-    # chain); a clamped chain is exactly straight: stretched (mid on the axis at l1) or folded back.
-    diff = l1 - l2  # grouped so that nothing cancels catastrophically (l1 close to l2, d tiny)
-    along = (diff * reach_max + d * d) / (2.0 * safe_d)
-    heron = (np.maximum(reach_max + d, 0.0) * np.maximum(reach_max - d, 0.0)
-             * np.maximum(d + diff, 0.0) * np.maximum(d - diff, 0.0))
-    radius = np.sqrt(heron) / (2.0 * safe_d)
-    along = np.minimum(np.maximum(along, -l1), l1)
-    radius = np.minimum(radius, l1)
-    on_axis = d <= 1e-12  # l1 == l2 folded onto the root: the mid joint is anywhere on a sphere
-    if on_axis.any():
-        along = np.where(on_axis, 0.0, along)
-        radius = np.where(on_axis, l1, radius)
-    straight = ~reached & ~on_axis
-    if straight.any():
-        along = np.where(straight, np.where((dist > reach_max) | (l1 >= l2), l1, -l1), along)
-        radius = np.where(straight, 0.0, radius)
-
-    u = _perpendicular(axis, pole)
-    v = cross3(axis, u)
-    mid = root + along[:, None] * axis + (radius * np.cos(swivel))[:, None] * u \
-        + (radius * np.sin(swivel))[:, None] * v
-    # A reachable target is met exactly; an unreachable one is clamped along the root->target direction.
-    end = target if reached.all() else np.where(reached[:, None], target, root + d[:, None] * axis)
+def two_bone_ik_prepared(root: np.ndarray, target: np.ndarray, c: ChainLengths, pole: np.ndarray,
+                         swivel: np.ndarray | None, pole_floor: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`two_bone_ik` of (F, 3) ``root``, ``target`` and ``pole`` rows with the chains' length terms
+    ``c`` given (and ``swivel`` None for all zero; ``pole_floor``: the pole's degeneracy threshold when the
+    poles are fixed): the same results, bit for bit.  Where a row is degenerate (a target on its root, a
+    chain folded onto it, a pole along its axis) it is :func:`two_bone_ik` itself."""
+    offset = target - root
+    dist = np.sqrt(np.einsum("fi,fi->f", offset, offset))
+    d = np.minimum(np.maximum(dist, c.reach_min), c.reach_max)
+    sw = 0.0 if swivel is None else swivel
+    if not (dist.min() > 1e-9 and d.min() > 1e-12):
+        return two_bone_ik(root, c.l1, c.l2, target, pole=pole, swivel=sw)
+    axis = offset / dist[:, None]
+    perp = pole - np.einsum("fi,fi->f", pole, axis)[:, None] * axis
+    n = np.sqrt(np.einsum("fi,fi->f", perp, perp))
+    if pole_floor is None:
+        pole_floor = 1e-6 * np.maximum(np.sqrt(np.einsum("fi,fi->f", pole, pole)), _EPS)
+    if not np.all((n > pole_floor) & (n > 1e-12)):
+        return two_bone_ik(root, c.l1, c.l2, target, pole=pole, swivel=sw)
+    reached = (dist <= c.reach_max + c.tol) & (dist >= c.reach_min - c.tol)
+    along, radius = _circle(dist, d, d, reached, c)
+    mid, end = _place(root, target, axis, perp / n[:, None], dist, d, reached, along, radius, swivel)
     return mid, end, reached
 
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fk import channels_from_pose_matrices, offset_matrices
-from .ik import DEFAULT_POLE, two_bone_ik
+from .ik import DEFAULT_POLE, ChainLengths, two_bone_ik, two_bone_ik_prepared
 from .roles import RoleMap
 from .rotations import normalise_quaternions
 from .skeleton import PoseChannels, Skeleton
@@ -747,54 +747,10 @@ class _FreshChains:
             l1.append(np.full(k, lengths[0]))
             l2.append(np.full(k, lengths[1]))
         self.poles, self.sw = np.concatenate(poles), np.concatenate(sw)
-        self.l1, self.l2 = np.abs(np.concatenate(l1)), np.abs(np.concatenate(l2))
-        # two_bone_ik's constants of the chains' lengths, and of their poles and swivels where given.
-        self.reach_max = self.l1 + self.l2
-        self.reach_min = np.abs(self.l1 - self.l2)
-        self.tol = 1e-12 * np.maximum(self.reach_max, 1e-12)
-        self.diff = self.l1 - self.l2
-        self.folds = self.diff * self.reach_max
-        self.stretch = np.where(self.l1 >= self.l2, self.l1, -self.l1)
+        self.lengths = ChainLengths.of(np.concatenate(l1), np.concatenate(l2))   # two_bone_ik's terms
         self.pole_floor = (None if self.dynamic else
                            1e-6 * np.maximum(np.sqrt(np.einsum("fi,fi->f", self.poles, self.poles)), 1e-12))
         self.no_swivel = not self.dynamic and not np.any(self.sw)
-
-    def _ik(self, r: np.ndarray, poles: np.ndarray, sw: np.ndarray) -> tuple[np.ndarray, ...]:
-        """:func:`.ik.two_bone_ik` of the chains from roots ``r`` to their targets (rows chain after chain),
-        its arithmetic step for step with the lengths' terms computed once; where a row is degenerate (a
-        target on its root, a chain folded onto it, a pole along its axis) two_bone_ik itself."""
-        target = self.targets
-        offset = target - r
-        dist = np.sqrt(np.einsum("fi,fi->f", offset, offset))
-        d = np.minimum(np.maximum(dist, self.reach_min), self.reach_max)
-        if not (dist.min() > 1e-9 and d.min() > 1e-12):
-            return two_bone_ik(r, self.l1, self.l2, target, pole=poles, swivel=sw)
-        axis = offset / dist[:, None]
-        perp = poles - np.einsum("fi,fi->f", poles, axis)[:, None] * axis
-        n = np.sqrt(np.einsum("fi,fi->f", perp, perp))
-        floor = (1e-6 * np.maximum(np.sqrt(np.einsum("fi,fi->f", poles, poles)), 1e-12)
-                 if self.pole_floor is None else self.pole_floor)
-        if not np.all((n > floor) & (n > 1e-12)):
-            return two_bone_ik(r, self.l1, self.l2, target, pole=poles, swivel=sw)
-        reached = (dist <= self.reach_max + self.tol) & (dist >= self.reach_min - self.tol)
-        along = (self.folds + d * d) / (2.0 * d)
-        heron = (np.maximum(self.reach_max + d, 0.0) * np.maximum(self.reach_max - d, 0.0)
-                 * np.maximum(d + self.diff, 0.0) * np.maximum(d - self.diff, 0.0))
-        radius = np.sqrt(heron) / (2.0 * d)
-        along = np.minimum(np.maximum(along, -self.l1), self.l1)
-        radius = np.minimum(radius, self.l1)
-        straight = ~reached
-        if straight.any():
-            along = np.where(straight, np.where(dist > self.reach_max, self.l1, self.stretch), along)
-            radius = np.where(straight, 0.0, radius)
-        u = perp / n[:, None]
-        if self.no_swivel:      # (cos 0 = 1, and the sine's term, + 0, changes nothing)
-            mid = r + along[:, None] * axis + radius[:, None] * u
-        else:
-            mid = r + along[:, None] * axis + (radius * np.cos(sw))[:, None] * u \
-                + (radius * np.sin(sw))[:, None] * cross3(axis, u)
-        end = target if reached.all() else np.where(reached[:, None], target, r + d[:, None] * axis)
-        return mid, end, reached
 
     def solve(self, pts: np.ndarray, base: np.ndarray, reached: dict[str, np.ndarray],
               track: np.ndarray | None) -> np.ndarray:
@@ -811,7 +767,8 @@ class _FreshChains:
             for i, j in enumerate(self.dynamic):
                 rows, dyn = slice(j * k, (j + 1) * k), slice(i * k, (i + 1) * k)
                 poles[rows], sw[rows] = p_dyn[dyn], s_dyn[dyn]
-        mid, end, ok = self._ik(r, poles, sw)
+        mid, end, ok = two_bone_ik_prepared(r, self.targets, self.lengths, poles,
+                                            None if self.no_swivel else sw, self.pole_floor)
         a1 = shortest_arc(m_old - r, mid - r)
         e1 = r + np.einsum("kij,kj->ki", a1, e_old - r)
         a2 = shortest_arc(e1 - mid, end - mid)
