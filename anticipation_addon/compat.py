@@ -14,6 +14,9 @@ Everything else in the add-on goes through the few functions here.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
+
 import bpy
 
 #: Whether this Blender has slotted, layered actions (4.4+).
@@ -77,11 +80,16 @@ def fcurves_of(action: bpy.types.Action, obj: bpy.types.Object | None = None) ->
     return list(action.fcurves)
 
 
+#: The data path of the template curve :meth:`FCurveWriter.keyed` copies (removed before it returns).
+_TEMPLATE_PATH = "__anticipation_template__"
+
+
 class FCurveWriter:
     """Creates F-Curves in a new action for one object, whatever the Blender version.
 
     On 4.4+/5.0 it makes a slot for the object, a layer, a keyframe strip and the slot's channelbag;
-    on 4.2 it writes the legacy ``action.fcurves``.  ``new(data_path, index, group)`` returns the curve.
+    on 4.2 it writes the legacy ``action.fcurves``.  ``new(data_path, index, group)`` returns the curve;
+    :meth:`keyed` makes curves that come with their keys.
     """
 
     def __init__(self, action: bpy.types.Action, obj: bpy.types.Object) -> None:
@@ -102,6 +110,10 @@ class FCurveWriter:
             self._curves = action.fcurves
             self._groups = action.groups
             self._group_kw = "action_group"
+        # A channelbag's fcurves.new_from_fcurve copies a curve, keys and all, in C (checked on 5.0;
+        # 4.4 and 4.5 keep making curves one by one).
+        self._copy = (getattr(self._curves, "new_from_fcurve", None)
+                      if self.bag is not None and bpy.app.version >= (5, 0, 0) else None)
 
     def new(self, data_path: str, index: int, group: str):
         try:
@@ -111,6 +123,55 @@ class FCurveWriter:
             if self._groups is not None:
                 curve.group = self._groups.get(group) or self._groups.new(group)
             return curve
+
+    @contextlib.contextmanager
+    def keyed(self, count: int, settings: dict) -> Iterator[Callable]:
+        """``make(data_path, index, group)``: a new curve (as :meth:`new` makes it) holding ``count`` keys
+        with the per-key ``settings`` (``foreach_set`` name -> values, the same for every curve), the
+        rest as ``keyframe_points.add`` leaves them; the caller sets their ``co``.
+
+        Where the channelbag can copy curves (5.0), each is a copy (``fcurves.new_from_fcurve``) of one
+        template curve keyed here with ``keyframe_points.add`` and ``foreach_set`` (removed on exit):
+        Blender duplicates its keys instead of initialising them and setting every setting on every
+        curve; the curves, keys and groups are the ones :meth:`new`, ``keyframe_points.add`` and
+        ``foreach_set`` make one by one (elsewhere, what it does).
+        """
+        if self._copy is None or self._groups is None:
+            def make(data_path: str, index: int, group: str):
+                curve = self.new(data_path, index, group)
+                points = curve.keyframe_points
+                points.add(count)
+                for name, values in settings.items():
+                    points.foreach_set(name, values)
+                return curve
+
+            yield make
+            return
+        made: list = []   # the template, once made (on the first curve)
+        copy, groups, found = self._copy, self._groups, {}
+
+        def make(data_path: str, index: int, group: str):
+            if not made:
+                made.append(self._curves.new(_TEMPLATE_PATH, index=0))
+                points = made[0].keyframe_points
+                points.add(count)
+                for name, values in settings.items():
+                    points.foreach_set(name, values)
+            template = made[0]
+            template.array_index = index   # the copy's index
+            curve = copy(template, data_path=data_path)   # appended, in no group
+            if group:   # the group as fcurves.new(group_name=) finds or makes it
+                grp = found.get(group)
+                if grp is None:
+                    grp = found[group] = groups.get(group) or groups.new(group)
+                curve.group = grp
+            return curve
+
+        try:
+            yield make
+        finally:
+            if made:
+                self._curves.remove(made[0])
 
 
 def _ensure_channelbag(action: bpy.types.Action, slot):

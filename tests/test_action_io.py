@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import bpy
@@ -379,3 +380,181 @@ def test_reading_as_many_frames_as_there_are_keys_but_between_them_matches_blend
         assert np.array_equal(keyed.values[prop][:, i, k], co[1::2]), fc.data_path
         theirs = [fc.evaluate(f) for f in between[check]]
         np.testing.assert_allclose(read.values[prop][check, i, k], theirs, rtol=0, atol=1e-5)
+
+
+EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+
+
+def test_reading_converts_euler_keys_exactly_as_to_quaternions():
+    """Each bone's Euler keys become the quaternions ``to_quaternions`` gives, bit for bit but for the
+    sign of an exact zero (the clip keys exact zero angles), whatever the rotation orders (all six, mixed
+    over the bones, or one for all) and the angles (extreme ones too); the sampled values are not
+    modified."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
+    euler = sampled.values["rotation_euler"].copy()
+    edge = np.array([0.0, -0.0, np.pi, -np.pi, 2.0 * np.pi, 1e-300, -5e-324, 7.5, -1e3, np.pi / 2])
+    euler[:len(edge)] = edge[:, None, None]               # every angle of every bone on a few frames
+    euler[len(edge):2 * len(edge), :, 1] = edge[:, None]  # one angle only
+    before = euler.copy()
+    edited = SampledChannels(sampled.frames, dict(sampled.values, rotation_euler=euler), sampled.keyed)
+    mixed = [EULER_ORDERS[i % len(EULER_ORDERS)] for i in range(len(skel))]
+    for modes in (skel.rotation_modes, mixed, ["YZX"] * len(skel)):
+        pose, _ = pose_channels_from(edited, dataclasses.replace(skel, rotation_modes=modes))
+        for mode in set(modes):
+            bones = [i for i, m in enumerate(modes) if m == mode]
+            expected = to_quaternions(euler[:, bones], mode)
+            assert np.array_equal(pose.rotation[:, bones], expected), mode   # equal floats: equal bits, or ±0
+    assert euler.tobytes() == before.tobytes()
+
+
+def test_reading_does_not_depend_on_the_order_of_the_curves():
+    """An action holding the same F-Curves in another order (bones and channels shuffled) reads the same
+    channels, bit for bit."""
+    obj = import_clip("cmu_02_01_walk")
+    skel = skeleton_from_armature(obj)
+    original = obj.animation_data.action
+    curves = action_fcurves(original, obj)
+    shuffled = bpy.data.actions.new("shuffled")
+    writer = compat.FCurveWriter(shuffled, obj)
+    for j in np.random.default_rng(5).permutation(len(curves)):
+        fc = curves[j]
+        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        interp = np.empty(len(fc.keyframe_points), dtype=np.uint8)
+        fc.keyframe_points.foreach_get("interpolation", interp)
+        copy = writer.new(fc.data_path, fc.array_index, fc.group.name)
+        copy.keyframe_points.add(len(co) // 2)
+        copy.keyframe_points.foreach_set("co", co)
+        copy.keyframe_points.foreach_set("interpolation", interp)
+    assert [fc.data_path for fc in action_fcurves(shuffled, obj)] != [fc.data_path for fc in curves]
+    for frames in (None, np.arange(2, 300, 3, dtype=float)):
+        ours = sample_pose_channels(obj, original, frames, unkeyed="rest", skel=skel)
+        theirs = sample_pose_channels(obj, shuffled, frames, unkeyed="rest", skel=skel)
+        assert ours.same(theirs)
+        assert all(ours.values[k].tobytes() == theirs.values[k].tobytes() for k in ours.values)
+
+
+def test_writing_over_a_source_with_scattered_changed_frames_matches_comparing_every_frame():
+    """``changed`` naming scattered frames (not one run) writes the keys that comparing every frame
+    writes; all-'KEYFRAME' key types write what no key types write."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
+    source, missing = pose_channels_from(sampled, skel)
+    pose = source.copy()
+    scattered = np.array([3, 40, 41, 42, 300, 301, 650, len(pose.frames) - 1])
+    turn = to_quaternions(np.array([0.02, 0.04, -0.03]), "XYZ")
+    pose.rotation[scattered, 1:] = quaternion_multiply(turn, pose.rotation[scattered, 1:])
+    pose.location[scattered, 0] += 0.05
+    kw = {"skel": skel, "unkeyed": missing, "source": source, "source_values": sampled}
+    compared = keys_snapshot(write_action(obj, "compared", pose, **kw), obj)
+    named = write_action(obj, "named", pose, changed=scattered[::-1], **kw)
+    assert_same_keys(compared, keys_snapshot(named, obj))
+    zeros = np.zeros(len(pose.frames), dtype=int)   # 'KEYFRAME'
+    typed = write_action(obj, "typed", pose, changed=scattered, key_types=zeros, **kw)
+    assert_same_keys(compared, keys_snapshot(typed, obj))
+    assert {k.type for fc in action_fcurves(typed, obj) for k in fc.keyframe_points} == {"KEYFRAME"}
+    root = skel.names[0]
+    assert np.array_equal(compared[(f'pose.bones["{root}"].location', 0)][1::2][scattered],
+                          pose.location[scattered, 0, 0].astype(np.float32))
+
+
+def test_bones_whose_source_jumps_after_the_changed_frames_are_each_converted_throughout():
+    """Several bones of one rotation order whose keyed angles jump by a full turn right after the changed
+    frames: each is converted over the whole clip from its own pose, as continuous as the clip; the others
+    keep the source's keys outside the changed frames."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
+    source, missing = pose_channels_from(sampled, skel)
+    lo, hi = 200, 260
+    pose = source.copy()
+    turn = to_quaternions(np.array([-0.04, 0.03, 0.02]), "XYZ")
+    pose.rotation[lo:hi] = quaternion_multiply(turn, pose.rotation[lo:hi])
+    mode = skel.rotation_modes[skel.index("LeftElbow")]
+    same_order = [i for i, m in enumerate(skel.rotation_modes) if m == mode]
+    jumps = same_order[2::3]
+    assert len(jumps) >= 3
+    values = {prop: v.copy() for prop, v in sampled.values.items()}
+    values["rotation_euler"][hi:, jumps, 1] -= 2.0 * np.pi
+    kw = {"skel": skel, "unkeyed": missing, "source": source,
+          "source_values": SampledChannels(sampled.frames, values, sampled.keyed)}
+    keys = keys_snapshot(write_action(obj, "jumps", pose, changed=np.arange(lo, hi), **kw), obj)
+    outside = np.r_[0:lo, hi:len(pose.frames)]
+    for i in same_order:
+        name = skel.names[i]
+        rot = np.stack([keys[(f'pose.bones["{name}"].rotation_euler', k)][1::2] for k in range(3)], axis=-1)
+        q = to_quaternions(rot.astype(float), mode)
+        assert np.all(np.abs(np.abs(np.sum(q * pose.rotation[:, i], axis=-1)) - 1.0) < 1e-5), name
+        if i in jumps:   # not the jumped keys, and as continuous as the clip's own
+            assert np.all(np.abs(rot[hi:] - values["rotation_euler"][hi:, i]).max(axis=1) > 1.0), name
+            own = np.abs(np.diff(sampled.values["rotation_euler"][:, i], axis=0)).max()
+            assert np.abs(np.diff(rot, axis=0)).max() < own + 0.1, name
+        else:
+            assert np.array_equal(rot[outside], values["rotation_euler"][outside, i].astype(np.float32)), name
+
+
+def _action_contents(action, obj) -> list:
+    """Every curve of ``action`` for ``obj`` (path, index, group, flags, every key property, byte for
+    byte), its groups (name, flags, channel count) and its slots and layers, in order."""
+    props = [p for p in bpy.types.Keyframe.bl_rna.properties if p.identifier != "rna_type"]
+    dtypes = {"FLOAT": np.float32, "ENUM": np.uint8, "BOOLEAN": bool, "INT": np.int32}
+    out = []
+    for fc in action_fcurves(action, obj):
+        points = fc.keyframe_points
+        keys = []
+        for p in props:
+            buf = np.empty(len(points) * max(1, getattr(p, "array_length", 0)), dtype=dtypes[p.type])
+            points.foreach_get(p.identifier, buf)
+            keys.append((p.identifier, buf.tobytes()))
+        out.append((fc.data_path, fc.array_index, fc.group.name if fc.group else None, fc.select, fc.hide,
+                    fc.lock, fc.mute, fc.extrapolation, fc.color_mode, fc.auto_smoothing, len(fc.modifiers),
+                    tuple(keys)))
+    if compat.is_layered(action):
+        bag = compat.channelbag_for_slot(action, compat.object_slot(action, obj))
+        groups = bag.groups
+        out.append([(s.identifier, s.target_id_type) for s in action.slots])
+        out.append([(layer.name, [s.type for s in layer.strips]) for layer in action.layers])
+    else:
+        groups = action.groups
+    out.append([(g.name, g.select, g.show_expanded, g.lock, g.mute, len(g.channels)) for g in groups])
+    return out
+
+
+def test_curves_copied_from_a_template_are_the_curves_made_one_by_one(monkeypatch):
+    """Where Blender can copy curves (5.0), the writer keys one template curve and copies it for every
+    channel: the action is the one made curve by curve with keyframe_points.add and foreach_set (paths,
+    groups, flags, every key property, slots), with no trace of the template, for a bake-like write (key
+    types, over the source) and for frames out of order (fcurve.update)."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
+    source, missing = pose_channels_from(sampled, skel)
+    pose = source.copy()
+    turn = to_quaternions(np.array([0.02, -0.03, 0.01]), "XYZ")
+    pose.rotation[100:180] = quaternion_multiply(turn, pose.rotation[100:180])
+    types = np.zeros(len(pose.frames), dtype=int)
+    types[100:180] = bpy.types.Keyframe.bl_rna.properties["type"].enum_items["BREAKDOWN"].value
+    kw = {"skel": skel, "unkeyed": missing, "source": source, "source_values": sampled,
+          "key_types": types, "changed": np.arange(100, 180)}
+    backwards = pose.copy()
+    backwards.frames = backwards.frames[::-1].copy()   # keys out of order: every curve sorted by update()
+    probe = bpy.data.actions.new("probe")
+    if bpy.app.version >= (5, 0, 0):   # (else made one by one either way)
+        assert compat.FCurveWriter(probe, obj)._copy is not None
+    bpy.data.actions.remove(probe)
+    copied = [write_action(obj, "copied", pose, **kw), write_action(obj, "copied backwards", backwards)]
+
+    class OneByOne(compat.FCurveWriter):
+        def __init__(self, action, obj):
+            super().__init__(action, obj)
+            self._copy = None
+
+    monkeypatch.setattr(compat, "FCurveWriter", OneByOne)
+    made = [write_action(obj, "made", pose, **kw), write_action(obj, "made backwards", backwards)]
+    for a, b in zip(copied, made, strict=True):
+        ours = _action_contents(a, obj)
+        assert ours == _action_contents(b, obj)
+        assert not any("template" in c[0] for c in ours if isinstance(c, tuple))

@@ -44,6 +44,7 @@ def _bone_property(data_path: str) -> tuple[str, str] | None:
     return None if m is None else (_unescape(m.group(1)), m.group(2))
 
 
+@functools.lru_cache(maxsize=4096)
 def _bone_path(bone: str, prop: str) -> str:
     return f'pose.bones["{bpy.utils.escape_identifier(bone)}"].{prop}'
 
@@ -108,8 +109,16 @@ def _current(obj: bpy.types.Object, names: list[str], prop: str, width: int) -> 
     bones = obj.pose.bones
     buf = np.empty(len(bones) * width, dtype=np.float32)
     bones.foreach_get(prop, buf)
-    order = {pb.name: i for i, pb in enumerate(bones)}
+    order = {name: i for i, name in enumerate(bones.keys())}
     return buf.reshape(-1, width)[[order[n] for n in names]].astype(float)
+
+
+def _run(frames: np.ndarray, n: int) -> np.ndarray | slice:
+    """``frames`` (sorted unique indices into n frames) as a slice when they are one run of frames (a
+    bake's window): indexing with it gives views, not copies of the same values."""
+    if len(frames) and 0 <= frames[0] and frames[-1] < n and frames[-1] - frames[0] + 1 == len(frames):
+        return slice(int(frames[0]), int(frames[-1]) + 1)
+    return frames
 
 
 def _rest_values(n: int, prop: str, width: int) -> np.ndarray:
@@ -191,6 +200,10 @@ def sample_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None 
             rest.append(i)
         else:
             full.append(i)
+    # Read in channel order, property by property: a property keyed on every channel is then one
+    # block of rows (copied out without gathering them first).
+    rank = {prop: r for r, prop in enumerate(props)}
+    full.sort(key=lambda i: (rank[work[i][0]], work[i][1] * props[work[i][0]] + work[i][2]))
     buf = np.empty((len(full), 2 * n_frames), dtype=np.float32)
     for r, i in enumerate(full):
         work[i][3].keyframe_points.foreach_get("co", buf[r])
@@ -227,7 +240,10 @@ def sample_pose_channels(obj: bpy.types.Object, action: bpy.types.Action | None 
         width = props[prop]
         if len(hits) == n_bones * width:   # every channel: one transposed copy, in channel order
             order = np.argsort(bones * width + ks)
-            values[prop].reshape(n_frames, n_bones * width)[:] = buf[rows[order], 1::2].T
+            block = rows[order]
+            if np.all(np.diff(block) == 1):
+                block = slice(int(block[0]), int(block[-1]) + 1)   # (as read: see full.sort above)
+            values[prop].reshape(n_frames, n_bones * width)[:] = buf[block, 1::2].T
         else:
             values[prop][:, bones, ks] = buf[rows, 1::2].T
         keyed[prop][bones] = True
@@ -264,8 +280,9 @@ def _sparse_product(a: list, b: list) -> list:
 
 def _quaternions(values: np.ndarray, mode: str, out: np.ndarray | None = None) -> np.ndarray:
     """:func:`..core.rotations.to_quaternions` of ``values`` in ``mode`` (into ``out`` when given), bit for
-    bit; for an Euler mode without its zero products and with one cosine and one sine call for all three
-    angles (reading a clip converts every bone's rotation on every frame)."""
+    bit but for the sign of an exact zero; for an Euler mode without its zero products and with one cosine
+    and one sine call for all three angles (reading a clip converts every bone's rotation on every
+    frame)."""
     if mode not in EULER_MODES or values.shape[-1] != 3:
         q = to_quaternions(values, mode)
         if out is None:
@@ -397,12 +414,13 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     """A NEW action named ``name`` (Blender adds ``.001`` if taken) holding ``pose`` for ``bones``.
 
     One linear key per frame per channel, written with ``keyframe_points.add`` + ``foreach_set``
-    (``fcurve.update()`` only when ``pose.frames`` are not strictly increasing, as Blender's own
-    ``KeyframesCo`` does): location (not for connected bones, which ignore it), rotation in each
-    bone's own rotation mode (Euler continuous from frame to frame, quaternions sign continuous) and
-    scale, F-Curves grouped by bone name.  On 4.4+/5.0 the action gets a slot for ``obj``, a layer, a
-    keyframe strip and the slot's channelbag.  Existing actions are never modified; ``assign`` makes
-    the new action (and its slot) ``obj``'s active one.  ``pose`` holds every bone of
+    (on 5.0 into one template curve that Blender copies for every channel, the same curves:
+    :meth:`..compat.FCurveWriter.keyed`; ``fcurve.update()`` only when ``pose.frames`` are not strictly
+    increasing, as Blender's own ``KeyframesCo`` does): location (not for connected bones, which ignore
+    it), rotation in each bone's own rotation mode (Euler continuous from frame to frame, quaternions
+    sign continuous) and scale, F-Curves grouped by bone name.  On 4.4+/5.0 the action gets a slot for
+    ``obj``, a layer, a keyframe strip and the slot's channelbag.  Existing actions are never modified;
+    ``assign`` makes the new action (and its slot) ``obj``'s active one.  ``pose`` holds every bone of
     :func:`skeleton_from_armature` (as :func:`read_pose_channels` returns it).  ``key_types``: the
     keyframe type (``Keyframe.type`` enum values) of each frame's keys, on every curve (default
     'KEYFRAME').  ``skel``: the armature's skeleton when the caller already has it.  ``unkeyed``
@@ -449,14 +467,15 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
     differs = rows = None   # (F, B) rotations not the source's; the frames where anything is not
     if source is not None:
         at = slice(None) if changed is None else np.unique(np.asarray(changed, dtype=int))
-        rot = np.any(pose.rotation[at] != source.rotation[at], axis=2)
-        moved = (np.any(rot, axis=1) | np.any(pose.location[at] != source.location[at], axis=(1, 2))
-                 | np.any(pose.scale[at] != source.scale[at], axis=(1, 2)))
+        view = at if changed is None else _run(at, n)
+        rot = np.any(pose.rotation[view] != source.rotation[view], axis=2)
+        moved = (np.any(rot, axis=1) | np.any(pose.location[view] != source.location[view], axis=(1, 2))
+                 | np.any(pose.scale[view] != source.scale[view], axis=(1, 2)))
         if changed is None:
             differs, rows = rot, np.flatnonzero(moved)
         else:
             differs = np.zeros(pose.rotation.shape[:2], dtype=bool)
-            differs[at] = rot
+            differs[view] = rot
             rows = at[moved]
     rot_values: dict[int, tuple[_Rotations, int]] = {}   # j -> (its mode's rotation keys, its position)
     for mode in sorted(set(modes)):
@@ -464,99 +483,86 @@ def write_action(obj: bpy.types.Object, name: str, pose: PoseChannels, bones: li
         rots = _rotation_values(pose, idx[sel], mode, source, source_values, differs)
         for k, j in enumerate(sel):
             rot_values[j] = (rots, k)
-    # Locations agree to float rounding of the armature's size (keys are float32 anyway).
-    loc_tol = 1e-6 * max(1.0, float(np.abs(skel.rest[:, :3, 3]).max()), float(np.abs(skel.tails).max()))
-    same: dict[str, np.ndarray] = {}
-    if unkeyed is not None and source is not None:
-        # Per bone: does the pose leave each channel as the source reads it (on every frame)?  Where it
-        # is the source's, bit for bit, it does; the other frames are compared to rounding.
-        p_rot, s_rot = pose.rotation[rows], source.rotation[rows]
-        same["rotation"] = np.all(np.abs(np.einsum("fbi,fbi->fb", p_rot, s_rot)) >= 1.0 - 1e-12, axis=0)
-        same["location"] = np.all(np.abs(pose.location[rows] - source.location[rows]) <= loc_tol, axis=(0, 2))
-        same["scale"] = np.all(np.abs(pose.scale[rows] - source.scale[rows]) <= 1e-6, axis=(0, 2))
 
     # Per channel and bone (skeleton order): not written, because the source does not key it, the pose
-    # leaves it as the source reads it, and the pose bone holds that value now (what Blender shows).
+    # leaves it as the source reads it (to float rounding) and the pose bone holds that value now (what
+    # Blender shows).
     skip = {c: np.zeros(n_bones, dtype=bool) for c in ("location", "rotation", "scale")}
-    for channel, out in skip.items():
-        if not same:
-            break
-        cand = same[channel] & np.array([channel in unkeyed.get(b, ()) for b in skel.names], dtype=bool)
-        if not cand.any():
-            continue
-        if channel == "rotation":
-            for i in np.flatnonzero(cand):
-                mode = pose_bones[skel.names[i]].rotation_mode
-                prop, width = _ROTATION_PROP[mode]
-                cur = to_quaternions(_current(obj, [skel.names[i]], prop, width)[0], mode)
-                out[i] = abs(float(np.dot(cur, source.rotation[0, i]))) >= 1.0 - 1e-9
-        else:
-            tol = 1e-6 if channel == "scale" else loc_tol
-            now = _current(obj, skel.names, channel, 3)
-            out[:] = cand & np.all(np.abs(now - getattr(source, channel)[0]) <= tol, axis=1)
+    if unkeyed is not None and source is not None:
+        # Locations agree to float rounding of the armature's size (keys are float32 anyway).
+        loc_tol = 1e-6 * max(1.0, float(np.abs(skel.rest[:, :3, 3]).max()), float(np.abs(skel.tails).max()))
+        for channel, out in skip.items():
+            cand = np.array([channel in unkeyed.get(b, ()) for b in skel.names], dtype=bool)
+            if not cand.any():
+                continue
+            # Per bone: does the pose leave the channel as the source reads it (on every frame)?  Where
+            # it is the source's, bit for bit, it does; the other frames are compared to rounding.
+            some = _run(rows, n)
+            p, s = getattr(pose, channel)[some], getattr(source, channel)[some]
+            if channel == "rotation":
+                cand &= np.all(np.abs(np.einsum("fbi,fbi->fb", p, s)) >= 1.0 - 1e-12, axis=0)
+                for i in np.flatnonzero(cand):
+                    mode = pose_bones[skel.names[i]].rotation_mode
+                    prop, width = _ROTATION_PROP[mode]
+                    cur = to_quaternions(_current(obj, [skel.names[i]], prop, width)[0], mode)
+                    out[i] = abs(float(np.dot(cur, source.rotation[0, i]))) >= 1.0 - 1e-9
+            else:
+                tol = 1e-6 if channel == "scale" else loc_tol
+                cand &= np.all(np.abs(p - s) <= tol, axis=(0, 2))
+                if cand.any():
+                    now = _current(obj, skel.names, channel, 3)
+                    out[:] = cand & np.all(np.abs(now - getattr(source, channel)[0]) <= tol, axis=1)
 
-    curves: list[tuple[str, int, str]] = []   # (data path, index, group), in writing order
-    # Where each curve's values come from: rows of the key buffer per source array and its columns.
-    parts: dict[int, tuple[np.ndarray, list[int], list[int], list[int]]] = {}   # id -> (array, rows, b, k)
-
-    placed: dict[int, tuple[_Rotations, list[int], list[int], list[int]]] = {}   # id -> (rots, rows, pos, k)
-
-    def take(array: np.ndarray, bone: int, width: int) -> None:
-        entry = parts.setdefault(id(array), (array, [], [], []))
-        entry[1].extend(range(len(curves), len(curves) + width))
-        entry[2].extend([bone] * width)
-        entry[3].extend(range(width))
-
+    # The curves in writing order: (data path, index, group, values (F,) as a view of the source array,
+    # the runs (first frame, end frame, values) written over them).
+    curves: list[tuple[str, int, str, np.ndarray, list[tuple[int, int, np.ndarray]]]] = []
+    connected = skel.connected.tolist()
+    skipped = {c: v.tolist() for c, v in skip.items()}
     for j, bone in enumerate(names):
         i = int(idx[j])
-        if not skel.connected[i] and not skip["location"][i]:
-            take(pose.location, i, 3)
-            curves += [(_bone_path(bone, "location"), k, bone) for k in range(3)]
-        rots, pos = rot_values[j]
-        if not skip["rotation"][i]:
-            width = rots.base.shape[2]
-            entry = placed.setdefault(id(rots), (rots, [], [], []))
-            entry[1].extend(range(len(curves), len(curves) + width))
-            entry[2].extend([pos] * width)
-            entry[3].extend(range(width))
-            take(rots.base, int(rots.cols[pos]), width)
-            prop = _ROTATION_PROP[modes[j]][0]
-            curves += [(_bone_path(bone, prop), k, bone) for k in range(width)]
-        if not skip["scale"][i]:
-            take(pose.scale, i, 3)
-            curves += [(_bone_path(bone, "scale"), k, bone) for k in range(3)]
-    # Every curve's keys, (C, F, 2) float32: frame and value.
-    co = np.empty((len(curves), n, 2), dtype=np.float32)
-    co[:, :, 0] = frames
-    for array, rows, cols, ks in parts.values():
-        co[rows, :, 1] = array[:, cols, ks].T
-    for rots, rows, pos, ks in placed.values():   # the converted runs of frames over the source's keys
-        rows, pos, ks = np.array(rows, dtype=int), np.array(pos, dtype=int), np.array(ks, dtype=int)
-        for a, b, conv, which in rots.patches:
-            if which is None:
-                co[rows, a:b, 1] = conv[:, pos, ks].T
-            else:
-                hit = which[pos]
-                at = (np.cumsum(which) - 1)[pos[hit]]   # positions among the converted bones
-                co[rows[hit], a:b, 1] = conv[:, at, ks[hit]].T
+        if not connected[i] and not skipped["location"][i]:
+            path = _bone_path(bone, "location")
+            curves += [(path, k, bone, pose.location[:, i, k], []) for k in range(3)]
+        if not skipped["rotation"][i]:
+            rots, pos = rot_values[j]
+            col = int(rots.cols[pos])
+            path = _bone_path(bone, _ROTATION_PROP[modes[j]][0])
+            for k in range(rots.base.shape[2]):
+                runs = []
+                for a, b, conv, which in rots.patches:   # the converted runs of frames, in order
+                    if which is None:
+                        runs.append((a, b, conv[:, pos, k]))
+                    elif which[pos]:
+                        runs.append((a, b, conv[:, int(np.count_nonzero(which[:pos])), k]))
+                curves.append((path, k, bone, rots.base[:, col, k], runs))
+        if not skipped["scale"][i]:
+            path = _bone_path(bone, "scale")
+            curves += [(path, k, bone, pose.scale[:, i, k], []) for k in range(3)]
 
+    if any(len(column) != n for _, _, _, column, _ in curves):   # before anything is made
+        raise ValueError(f"the pose's channels (or source_values) are not on the pose's {n} frames")
     action = bpy.data.actions.new(name)
     writer = compat.FCurveWriter(action, obj)
-    interp = np.full(n, _linear_enum(), dtype=_ENUM_DTYPE)
-    new = writer.new
+    # Every key linear, typed by frame: keyframe_points.add makes Bezier 'KEYFRAME' keys (4.2 and 5.0).
+    settings = {"interpolation": np.full(n, _linear_enum(), dtype=_ENUM_DTYPE)}
+    if types is not None and types.any():
+        settings["type"] = types
     # Like Blender's own KeyframesCo, skip fcurve.update() (sorting, handles) when the keys already are
     # in order with no duplicate frames and linear: it is a third of the writing time.
     needs_update = not bool(np.all(np.diff(frames) > 0))
-    for (path, k, group), keys in zip(curves, co, strict=True):
-        fc = new(path, k, group)
-        points = fc.keyframe_points
-        points.add(n)
-        points.foreach_set("co", keys.reshape(-1))
-        points.foreach_set("interpolation", interp)
-        if types is not None:
-            points.foreach_set("type", types)
-        if needs_update:
-            fc.update()
+    # One curve's keys (frame, value), float32: the frames once, each curve's values in turn.
+    keys = np.empty(2 * n, dtype=np.float32)
+    keys[0::2] = frames
+    key_values = keys[1::2]
+    with writer.keyed(n, settings) as make:
+        for path, k, group, column, runs in curves:
+            key_values[:] = column
+            for a, b, run in runs:
+                key_values[a:b] = run
+            fc = make(path, k, group)
+            fc.keyframe_points.foreach_set("co", keys)
+            if needs_update:
+                fc.update()
     if assign:
         compat.assign_action(obj, action, writer.slot)
     return action
