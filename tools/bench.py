@@ -253,10 +253,11 @@ def bench_live(path: Path) -> None:
 def bench_bake(path: Path) -> None:
     """Clip seconds of the baked window (recognition to return) per second of compute (aim >= 20x).
 
-    Two figures, each the best of 3 with the split of ``report["timings_s"]`` (start to end of
-    ``bake_threat``): **cold**, the first bake of a freshly loaded clip (the source is read and measured:
-    world matrices, rig model, support on every frame), the headline; **warm**, a re-bake after moving
-    the threat, which is what an animator does next (the source's keys are read again and found
+    Two figures, each the best of 5 (this VM's timing drifts by up to 60%) with the split of
+    ``report["timings_s"]`` (start to end of ``bake_threat``): **cold**, the first bake of a freshly
+    loaded clip (the source is read and measured: the rig model, the feet on every frame for the
+    support, the world matrices where the bake reads them), the headline; **warm**, a re-bake after
+    moving the threat, which is what an animator does next (the source's keys are read again and found
     unchanged, so its analysis is reused: ``report["read_reused"]``).
     """
     import math
@@ -271,7 +272,7 @@ def bench_bake(path: Path) -> None:
     clip = MOCAP_DIR / "cmu_131_01_start_walk_stop_3dsmax.bvh"
     clip = clip if clip.exists() else path
     cold, warm = [], []
-    for azimuths in ((20.0, 35.0), (20.0, 5.0), (20.0, 50.0)):
+    for azimuths in ((20.0, 35.0), (20.0, 5.0), (20.0, 50.0), (20.0, 65.0), (20.0, -10.0)):
         obj = load_clip(clip)
         if not hasattr(bpy.types.Object, "anticipation_threat"):
             anticipation_addon.register()
