@@ -23,6 +23,7 @@ from anticipation_addon.adapters.action_io import (
 from anticipation_addon.adapters.armature import skeleton_from_armature
 from anticipation_addon.core import fk
 from anticipation_addon.core.rotations import quaternion_multiply, to_quaternions
+from anticipation_addon.core.skeleton import PoseChannels
 
 ROUND_TRIP_TOL = 1e-5  # of the character's height
 
@@ -323,6 +324,24 @@ def test_bad_input_gives_clear_errors():
         read_pose_channels(empty)
 
 
+def _read_as_the_bake_does():
+    """The bench clip's armature, skeleton, sampled keys, channels and unkeyed channels, read as the bake
+    reads its source (unkeyed channels at rest)."""
+    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
+    skel = skeleton_from_armature(obj)
+    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
+    source, missing = pose_channels_from(sampled, skel)
+    return obj, skel, sampled, source, missing
+
+
+def _turned(pose: PoseChannels, rows, angles: list[float]) -> PoseChannels:
+    """A copy of ``pose`` with the rotations at ``rows`` (an index of frames, bones) turned by the XYZ
+    Euler ``angles`` (radians)."""
+    out = pose.copy()
+    out.rotation[rows] = quaternion_multiply(to_quaternions(np.array(angles), "XYZ"), out.rotation[rows])
+    return out
+
+
 def test_writing_over_a_source_keeps_its_keys_where_the_pose_is_the_source():
     """Written from a source as the bake writes (``unkeyed``, ``source``, ``source_values``): where the pose
     is the source's, every rotation key is the source's own value, bit for bit; the changed frames are
@@ -330,14 +349,9 @@ def test_writing_over_a_source_keeps_its_keys_where_the_pose_is_the_source():
     is converted throughout instead, continuous; naming the changed frames (``changed``) gives the same
     keys as comparing every frame; the channels the source does not key and the pose leaves are not
     written."""
-    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
-    skel = skeleton_from_armature(obj)
-    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
-    source, missing = pose_channels_from(sampled, skel)
+    obj, skel, sampled, source, missing = _read_as_the_bake_does()
     lo, hi = 300, 340
-    pose = source.copy()
-    turn = to_quaternions(np.array([0.03, -0.02, 0.05]), "XYZ")
-    pose.rotation[lo:hi] = quaternion_multiply(turn, pose.rotation[lo:hi])   # every bone, on [lo, hi)
+    pose = _turned(source, np.s_[lo:hi], [0.03, -0.02, 0.05])   # every bone, on [lo, hi)
     jump = skel.index("LeftElbow")
     values = {prop: v.copy() for prop, v in sampled.values.items()}
     values["rotation_euler"][hi:, jump, 0] += 2.0 * np.pi   # the same rotations, keyed a turn further on
@@ -439,14 +453,9 @@ def test_reading_does_not_depend_on_the_order_of_the_curves():
 def test_writing_over_a_source_with_scattered_changed_frames_matches_comparing_every_frame():
     """``changed`` naming scattered frames (not one run) writes the keys that comparing every frame
     writes; all-'KEYFRAME' key types write what no key types write."""
-    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
-    skel = skeleton_from_armature(obj)
-    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
-    source, missing = pose_channels_from(sampled, skel)
-    pose = source.copy()
-    scattered = np.array([3, 40, 41, 42, 300, 301, 650, len(pose.frames) - 1])
-    turn = to_quaternions(np.array([0.02, 0.04, -0.03]), "XYZ")
-    pose.rotation[scattered, 1:] = quaternion_multiply(turn, pose.rotation[scattered, 1:])
+    obj, skel, sampled, source, missing = _read_as_the_bake_does()
+    scattered = np.array([3, 40, 41, 42, 300, 301, 650, len(source.frames) - 1])
+    pose = _turned(source, np.s_[scattered, 1:], [0.02, 0.04, -0.03])
     pose.location[scattered, 0] += 0.05
     kw = {"skel": skel, "unkeyed": missing, "source": source, "source_values": sampled}
     compared = keys_snapshot(write_action(obj, "compared", pose, **kw), obj)
@@ -465,14 +474,9 @@ def test_bones_whose_source_jumps_after_the_changed_frames_are_each_converted_th
     """Several bones of one rotation order whose keyed angles jump by a full turn right after the changed
     frames: each is converted over the whole clip from its own pose, as continuous as the clip; the others
     keep the source's keys outside the changed frames."""
-    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
-    skel = skeleton_from_armature(obj)
-    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
-    source, missing = pose_channels_from(sampled, skel)
+    obj, skel, sampled, source, missing = _read_as_the_bake_does()
     lo, hi = 200, 260
-    pose = source.copy()
-    turn = to_quaternions(np.array([-0.04, 0.03, 0.02]), "XYZ")
-    pose.rotation[lo:hi] = quaternion_multiply(turn, pose.rotation[lo:hi])
+    pose = _turned(source, np.s_[lo:hi], [-0.04, 0.03, 0.02])
     mode = skel.rotation_modes[skel.index("LeftElbow")]
     same_order = [i for i, m in enumerate(skel.rotation_modes) if m == mode]
     jumps = same_order[2::3]
@@ -528,13 +532,8 @@ def test_curves_copied_from_a_template_are_the_curves_made_one_by_one(monkeypatc
     channel: the action is the one made curve by curve with keyframe_points.add and foreach_set (paths,
     groups, flags, every key property, slots), with no trace of the template, for a bake-like write (key
     types, over the source) and for frames out of order (fcurve.update)."""
-    obj = import_clip("cmu_131_01_start_walk_stop_3dsmax")
-    skel = skeleton_from_armature(obj)
-    sampled = sample_pose_channels(obj, unkeyed="rest", skel=skel)
-    source, missing = pose_channels_from(sampled, skel)
-    pose = source.copy()
-    turn = to_quaternions(np.array([0.02, -0.03, 0.01]), "XYZ")
-    pose.rotation[100:180] = quaternion_multiply(turn, pose.rotation[100:180])
+    obj, skel, sampled, source, missing = _read_as_the_bake_does()
+    pose = _turned(source, np.s_[100:180], [0.02, -0.03, 0.01])
     types = np.zeros(len(pose.frames), dtype=int)
     types[100:180] = bpy.types.Keyframe.bl_rna.properties["type"].enum_items["BREAKDOWN"].value
     kw = {"skel": skel, "unkeyed": missing, "source": source, "source_values": sampled,
