@@ -114,6 +114,7 @@ class FCurveWriter:
         # 4.4 and 4.5 keep making curves one by one).
         self._copy = (getattr(self._curves, "new_from_fcurve", None)
                       if self.bag is not None and bpy.app.version >= (5, 0, 0) else None)
+        self._found_groups: dict = {}
 
     def new(self, data_path: str, index: int, group: str):
         try:
@@ -121,8 +122,15 @@ class FCurveWriter:
         except TypeError:  # a version whose fcurves.new takes no group: attach it by hand
             curve = self._curves.new(data_path, index=index)
             if self._groups is not None:
-                curve.group = self._groups.get(group) or self._groups.new(group)
+                curve.group = self._group(group)
             return curve
+
+    def _group(self, name: str):
+        """The action group ``name``, found or made as ``fcurves.new(group_name=)`` does."""
+        found = self._found_groups.get(name)
+        if found is None:
+            found = self._found_groups[name] = self._groups.get(name) or self._groups.new(name)
+        return found
 
     @contextlib.contextmanager
     def keyed(self, count: int, settings: dict) -> Iterator[Callable]:
@@ -148,7 +156,7 @@ class FCurveWriter:
             yield make
             return
         made: list = []   # the template, once made (on the first curve)
-        copy, groups, found = self._copy, self._groups, {}
+        copy = self._copy
 
         def make(data_path: str, index: int, group: str):
             if not made:
@@ -160,11 +168,8 @@ class FCurveWriter:
             template = made[0]
             template.array_index = index   # the copy's index
             curve = copy(template, data_path=data_path)   # appended, in no group
-            if group:   # the group as fcurves.new(group_name=) finds or makes it
-                grp = found.get(group)
-                if grp is None:
-                    grp = found[group] = groups.get(group) or groups.new(group)
-                curve.group = grp
+            if group:
+                curve.group = self._group(group)
             return curve
 
         try:
