@@ -26,12 +26,13 @@ Then, on every frame of the window:
   A foot the mocap lifts for good before the return is taken there by the return's blend;
 * each hand moves on a straight point-to-point path between its positions at the ends of each blend
   segment toward the keys (arm IK chains, Section V-A-1), bent round the shoulder where the line passes
-  close to it (:func:`_around_shoulder`); in the hold and the return the hand is the blended arm's.
+  close to it (:func:`_around_shoulder`); in the hold and the return the hand is the blended arm's, and
+  so it is in a segment whose line would whip the arm round (:func:`_lines_that_whip`: the line's
+  shoulder-wrist axis turning faster than :data:`LINE_AXIS_DEG_S` and than the blended arm's).
   The elbow's swivel is the blended (displacement-mapped)
-  arm's own, turned onto the straight path's shoulder-wrist axis (:func:`chain_pole`), so it is
+  arm's own, turned onto the path's shoulder-wrist axis (:func:`chain_pole`), so it is
   interpolated between the keys' and meets each key exactly; where the path passes close to the
-  shoulder, the elbow leans toward the normal of the axis's sweep (:func:`_sweep_swivel`; the upper
-  arm would turn round in a frame or two there), the hand is paced along its line by the arm's turn
+  shoulder the hand is paced along its line by the arm's turn
   rather than evenly in distance (:func:`_hand_pace`: evenly, the shoulder-wrist axis whips round at
   the hand's speed over its distance from the shoulder as it goes by) and the forearm's twist about its
   own axis is evened out over the segment (:func:`_even_forearm_twist`).  The knees follow the blended
@@ -92,6 +93,11 @@ SOFT_REACH: tuple[float, float] = (0.999, 0.9995)
 #: The most (m/s) the balance shift's fade adds to the pelvis's speed (the quality bound's allowance over
 #: the capture's own pelvis).
 PELVIS_EXTRA_M_S: float = 0.5
+#: A straight hand path (Section V-A-1) whose shoulder-wrist axis would turn faster than this (deg/s, and
+#: faster than the blended arm's) gives way to the blended arm in that blend segment: a quarter of the
+#: quality bound's 1,000 deg/s, the rest left to the elbow and the forearm, which turn faster than the
+#: axis (on the sweep, 250 left 53 bakes over the bone-speed bound and 500 left 71).
+LINE_AXIS_DEG_S: float = 250.0
 #: How far (s) a change of the balance correction is spread either side.
 SPREAD_S: float = 0.05
 
@@ -446,20 +452,6 @@ def _stance_weight(planted: np.ndarray, impact: int, ramp: int) -> np.ndarray:
     return ease(gap / ramp)
 
 
-@dataclass
-class _Sweep:
-    """Where the elbows turn to while the hands pass their shoulders (:func:`_sweep_swivel`): (W, S)
-    weights, (W, S, 3) unit normals, and per blend segment (G of them: ``bounds`` (G, 2) first and
-    last window index) and side, whether a hand passes (``active`` (G, S)) and the index into the
-    segment of its closest pass (``closest`` (G, S))."""
-
-    weight: np.ndarray
-    normal: np.ndarray
-    bounds: np.ndarray
-    active: np.ndarray
-    closest: np.ndarray
-
-
 def _segment_bounds(seg_idx: np.ndarray) -> np.ndarray:
     """(G, 2) the first and last window index of each blend segment present (:func:`_phase` gives them
     in time order, so each segment's frames are a run)."""
@@ -511,32 +503,6 @@ def _passes(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, reach: np
     active = ((last - first + 1 >= 3)[:, None] & ~(line_n < 1e-9 * reach) & (amount > 0.0))
     seg = np.searchsorted(first, np.arange(len(seg_idx)), "right") - 1     # each frame's segment (row)
     return _Passes(bounds, seg, at, amount, active, nrm / np.maximum(nrm_n, 1e-300)[..., None])
-
-
-def _sweep_swivel(root: np.ndarray, target: np.ndarray, seg_idx: np.ndarray, w: np.ndarray,
-                  reach: np.ndarray, bounds: np.ndarray | None = None) -> _Sweep:
-    """Where the elbows turn to while the hands pass their shoulders on straight paths (Section V-A-1).
-
-    On a straight path passing the shoulder (``root`` (W, S, 3), a side per column) at a distance
-    ``delta``, the shoulder-wrist axis sweeps round the normal of the plane of the shoulder and the path,
-    fastest where the hand passes closest: an elbow off that normal sweeps round with it (the upper arm
-    turning round in a frame or two), an elbow along it need not move.  The normal is the plane's on the
-    frame of the closest pass (:func:`_passes`), made perpendicular to each frame's axis: the plane
-    through the moving shoulder turns as fast as the axis where the path passes close.  Returns a
-    :class:`_Sweep`: per frame, weights and unit normals, and per segment of three frames or more, whether
-    the hand passes and its closest pass.  The weight grows as ``delta / reach`` ((S,) arm lengths) falls
-    through :data:`PASS_NEAR` and is ``4 w (1 - w)`` of that over the segment: nothing on the keys.
-    ``bounds`` as :func:`_passes` has it.
-    """
-    ps = _passes(root, target, seg_idx, reach, bounds)
-    on = ps.active[ps.seg]                                           # (W, S)
-    axis = unit((target - root).reshape(-1, 3)).reshape(target.shape)
-    n = ps.normal[ps.seg]
-    nrm = n - np.sum(n * axis, axis=-1, keepdims=True) * axis
-    nrm_n = np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
-    normal = np.where(on[..., None], nrm / nrm_n, 0.0)
-    weight = np.where(on, ps.amount[ps.seg] * 4.0 * w[:, None] * (1.0 - w[:, None]), 0.0)
-    return _Sweep(weight, normal, ps.bounds, ps.active, ps.at - ps.bounds[:, :1])
 
 
 def _arm_bend(r: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
@@ -686,48 +652,6 @@ def _tridiagonal_solve(band: np.ndarray, b: np.ndarray) -> np.ndarray:
     if info > 0:
         raise LinAlgError("singular matrix")
     return x
-
-
-def _lean_elbow(pole: np.ndarray, axis: np.ndarray, sweep: _Sweep) -> np.ndarray:
-    """The poles (W, S, 3) turned about the shoulder-wrist ``axis`` (W, S, 3, unit) toward the sweep
-    normals of :func:`_sweep_swivel` by its weights, on the side the elbow leans to where the hand passes
-    closest (angles unwrapped from there along the segment, so the turn never jumps)."""
-    if not sweep.active.any():
-        return pole
-    o = unit(pole - np.sum(pole * axis, axis=-1, keepdims=True) * axis)
-    nm = sweep.normal
-    # The angles to the normals and (exactly: negation is) to their opposites.
-    sn, cs = np.sum(cross3(o, nm) * axis, axis=-1), np.sum(o * nm, axis=-1)
-    ang, alt = np.arctan2(sn, cs), np.arctan2(-sn, -cs)                                          # (W, S)
-    first, last = sweep.bounds[:, 0], sweep.bounds[:, 1]
-    sides = np.arange(pole.shape[1])
-    at = first[:, None] + sweep.closest                            # (G, S) the closest pass's frame
-    use_alt = np.abs(ang[at, sides]) > np.pi / 2                  # lean the other way
-    seg = np.searchsorted(first, np.arange(len(pole)), "right") - 1
-    ang = np.where(use_alt[seg], alt, ang)
-    # Unwrapped from the closest pass forward and backward: (G, S, L) runs of frames from there.
-    span = np.arange(int((last - first).max()) + 1)
-    fwd = np.minimum(at[..., None] + span, last[:, None, None])
-    bwd = np.maximum(at[..., None] - span, first[:, None, None])
-    col = sides[None, :, None]
-    ahead = np.unwrap(ang[fwd, col], axis=-1)
-    behind = np.unwrap(ang[bwd, col], axis=-1)
-    out = np.zeros_like(ang)
-    keep_b = (at[..., None] - span >= first[:, None, None]) & sweep.active[..., None]
-    keep_f = (at[..., None] + span <= last[:, None, None]) & sweep.active[..., None]
-    g, sd, j = np.nonzero(keep_b)
-    out[bwd[g, sd, j], sd] = behind[g, sd, j]
-    g, sd, j = np.nonzero(keep_f)
-    out[fwd[g, sd, j], sd] = ahead[g, sd, j]
-    on = sweep.active[seg]
-    turned = _rotate_about(o, axis, np.where(on, sweep.weight * out, 0.0))
-    return np.where(on[..., None], turned, pole)
-
-
-def _rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """(..., 3) vectors ``v`` turned by ``angle`` (...) about the unit ``axis`` (..., 3) (Rodrigues)."""
-    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
-    return v * c + cross3(axis, v) * s + axis * (np.sum(axis * v, axis=-1, keepdims=True) * (1.0 - c))
 
 
 def _soft_reach_drop(d: np.ndarray, length: np.ndarray | float) -> np.ndarray:
@@ -1072,12 +996,14 @@ class _Paths:
     root_shift: np.ndarray          # (W, 3) the body's translation rooting it at the support foot
     wrists: np.ndarray              # (W, S, 3) the wrists' targets on their straight lines
     bounds: np.ndarray              # (G, 2) each blend segment's first and last frame
+    arm_blend: np.ndarray           # (W, S) frames whose wrist is the blended arm's, not a line's
 
 
-def _paths(rig: PointRig, win: _Window, pts: _Points, support: str) -> _Paths:
+def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float) -> _Paths:
     """Every point displaced from the mocap toward the keys as the pose is (the body's root and COM_des);
     the ankles as the feet are; straight lines between the keys for the wrists, each hand paced by the
-    arm's turn where its line passes close to the shoulder (Section V-A-1)."""
+    arm's turn where its line passes close to the shoulder (Section V-A-1), except where a line would
+    whip the arm round (:func:`_lines_that_whip`)."""
     k, seg_idx, w, ends_of = win.k, win.seg_idx, win.w, win.ends_of
     moc_pts, key_pts, bpts = pts.mocap, pts.keys, pts.blended
     p_keys = _sample(moc_pts, win.at_keys)
@@ -1114,10 +1040,37 @@ def _paths(rig: PointRig, win: _Window, pts: _Points, support: str) -> _Paths:
     # The hold and the return (V-B): the blended arm's own wrist (the held pose's, then its rotations
     # slerped back; the body rooted as the paths are), which falls back to the mocap steadily; a straight
     # line back can pass inside the arm's fold.
-    back = np.isin(win.kinds, ("hold", "return"))
-    wrists[back] = bpts[back][:, w_pts] + root_shift[back, None]
+    own = bpts[:, w_pts] + root_shift[:, None]
+    back = np.isin(win.kinds, ("hold", "return"))[:, None] | _lines_that_whip(shoulders, wrists, own, bounds,
+                                                                              win.seg_idx, fps)
+    wrists = np.where(back[..., None], own, wrists)
     wrists = np.where(pts.after[:, None, None], moc_pts[:, w_pts], wrists)
-    return _Paths(paths, {s: pa[:, j] for j, s in enumerate(SIDES)}, root_shift, wrists, bounds)
+    return _Paths(paths, {s: pa[:, j] for j, s in enumerate(SIDES)}, root_shift, wrists, bounds,
+                  back & ~pts.after[:, None])
+
+
+def _lines_that_whip(shoulders: np.ndarray, lines: np.ndarray, own: np.ndarray, bounds: np.ndarray,
+                     seg_idx: np.ndarray, fps: float) -> np.ndarray:
+    """(W, S) the frames of each blend segment and side whose straight hand path (Section V-A-1,
+    ``lines`` (W, S, 3)) would turn the shoulder-wrist axis faster than :data:`LINE_AXIS_DEG_S` and
+    than the blended arm's own wrist (``own``) turns it: there the hand takes the blended arm's way
+    (its rotations slerped between the same keys, so it meets them at the segment's ends) instead.
+    A straight line between two keys can pass the shoulder on the far side of the blended arm's
+    sweep, or have to cover a large turn in a few frames; its axis then whips round (issue 11's
+    speed budget)."""
+    def peak_turn(wr: np.ndarray) -> np.ndarray:         # (G, S) each segment's fastest axis turn, deg/s
+        axis = unit(wr - shoulders)
+        step = np.degrees(np.arccos(np.clip(np.sum(axis[1:] * axis[:-1], axis=-1), -1.0, 1.0))) * fps
+        sp = np.concatenate([step[:1] * 0.0, step])                        # (W, S): into each frame
+        out = np.zeros((len(bounds), shoulders.shape[1]))
+        for g, (a, b) in enumerate(bounds):
+            if b > a:
+                out[g] = sp[a + 1:b + 1].max(axis=0)
+        return out
+    line_peak, own_peak = peak_turn(lines), peak_turn(own)
+    whip = (line_peak > LINE_AXIS_DEG_S) & (line_peak > own_peak)
+    seg = np.searchsorted(bounds[:, 0], np.arange(len(seg_idx)), "right") - 1
+    return whip[seg]
 
 
 def _around_shoulder(shoulders: np.ndarray, starts: np.ndarray, ends: np.ndarray, line: np.ndarray,
@@ -1190,8 +1143,9 @@ def _limb_chains(rig: PointRig, win: _Window, pts: _Points, paths: _Paths, fps: 
     # In the hold and the return the hands are the blended arm's (:func:`_paths`): they ride the body as
     # it is let down too, so a straight (blocking) arm is not stretched onto its reach, where the elbow
     # would flip.
-    back = np.isin(win.kinds, ("hold", "return")) & ~after
-    wrist_t = {s: np.where(back[:, None], v + (off0 - paths.root_shift), v) for s, v in wrist_t.items()}
+    back = paths.arm_blend
+    wrist_t = {s: np.where(back[:, j, None], v + (off0 - paths.root_shift), v)
+               for j, (s, v) in enumerate(wrist_t.items())}
     # All four chains at once (arm l, arm r, leg l, leg r), frame by frame: (W * 4, 3) rows.
     ids = np.array([[rig.role_point(f"{j}_{s}") for j in joints]
                     for joints in chains.values() for s in SIDES])
@@ -1208,14 +1162,6 @@ def _limb_chains(rig: PointRig, win: _Window, pts: _Points, paths: _Paths, fps: 
     tgt = np.stack([wrist_t[s] for s in SIDES] + [ankle_t[s] for s in SIDES], axis=1).reshape(-1, 3)
     pole = chain_pole(root, mid, end, moved_root, tgt, back.reshape(-1, 3), np.tile(upper, k)[:, None])
     pole, moved_root = pole.reshape(k, nc, 3), moved_root.reshape(k, nc, 3)
-    # Where the hands pass close to the shoulders the shoulder-wrist axes whip round: the elbows lean
-    # toward the normal of the sweep, where they can stay while the axes turn.
-    arms = [list(chains).index("arm") * len(SIDES) + j for j in range(len(SIDES))]
-    wrists = np.stack([wrist_t[s] for s in SIDES], axis=1)
-    sweep = _sweep_swivel(moved_root[:, arms], wrists, seg_idx, w,
-                          np.array([sum(rig.arm_lengths[s]) for s in SIDES]), paths.bounds)
-    sweep.weight[np.isin(win.kinds, ("hold", "return"))] = 0.0     # the blended arm's own way back
-    pole[:, arms] = _lean_elbow(pole[:, arms], unit(wrists - moved_root[:, arms]), sweep)
     poles = {c: {s: pole[:, i * len(SIDES) + j] for j, s in enumerate(SIDES)} for i, c in enumerate(chains)}
     no_swivel = {s: np.zeros(k) for s in SIDES}
     body.chains_at = rig.chain_evaluator(k, wrist_targets=wrist_t, swivels=no_swivel, arm_poles=poles["arm"],
@@ -1349,7 +1295,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     pts = _window_points(model, world, win, win_world, blend, t)
     rig = pts.rig
     support = _support_side(pts, planted, win.first)                  # the root of the chain
-    paths = _paths(rig, win, pts, support)                            # the root's, ankles' and hands' paths
+    paths = _paths(rig, win, pts, support, fps)                       # the root's, ankles' and hands' paths
     body = _limb_chains(rig, win, pts, paths, fps)                    # the swivels, the chains to the paths
     state = body.evaluate(np.zeros((win.k, 2)), points_only=True)
     com_des = _com_des(win, pts, paths, state, ground, max_h, mpu, fps)
