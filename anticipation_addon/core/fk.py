@@ -503,6 +503,10 @@ def _sub_skeleton(skel: Skeleton, bones: tuple[int, ...]) -> Skeleton:
     return hit
 
 
+#: :class:`ClipWorld` chains a clip in chunks of this many frames (aligned to the clip's first frame).
+CLIP_CHUNK: int = 64
+
+
 class ClipWorld:
     """A clip's world matrices, (F, B, 4, 4) as :func:`world_matrices` gives them, computed when first read.
 
@@ -511,7 +515,7 @@ class ClipWorld:
     and their ancestors; ``np.asarray(w)`` (what a function that wants the whole array calls) computes
     the rest.  A bake reads a window of a long clip, and the feet over all of it (Sections III-B, IV):
     it needs a fraction of the clip's matrices.  Every frame comes out as the whole clip's forward
-    kinematics gives it, bit for bit (frames are chained at least two at a time, see :func:`_forward`).
+    kinematics gives it (to rounding), and the same to the bit however the clip is read (:meth:`_compute`).
     """
 
     ndim = 4
@@ -546,19 +550,22 @@ class ClipWorld:
         return self._rows[key]
 
     def _compute(self, rows: np.ndarray) -> None:
+        """Chain the frames ``rows`` not read yet, in the clip's fixed chunks of :data:`CLIP_CHUNK` frames
+        (the last one taking a lone remainder frame): each frame is always chained with the same
+        neighbours, so its matrices are the same to the bit whichever frames were read before (batched
+        products round by their batch; a bake reads windows of different lengths)."""
         need = np.unique(rows[~self._done[rows]])
         if len(need) == 0:
             return
-        if len(need) == 1 and self.shape[0] > 1:   # a single frame would round differently: add a neighbour
-            i = int(need[0])
-            need = np.array(sorted({i, i + 1 if i + 1 < self.shape[0] else i - 1}))
         if self._rows is None:
             self._rows = np.empty(self.shape)
-        p = self.pose
-        whole = len(need) == self.shape[0]
-        part = p if whole else PoseChannels(p.frames[need], p.location[need], p.rotation[need], p.scale[need])
-        self._rows[need] = world_matrices(self.skeleton, part)
-        self._done[need] = True
+        n, p = self.shape[0], self.pose
+        last = max((n - 2) // CLIP_CHUNK, 0)                # the last chunk's index
+        for c in np.unique(np.minimum(need // CLIP_CHUNK, last)).tolist():
+            a, b = c * CLIP_CHUNK, (n if c == last else (c + 1) * CLIP_CHUNK)
+            part = PoseChannels(p.frames[a:b], p.location[a:b], p.rotation[a:b], p.scale[a:b])
+            self._rows[a:b] = world_matrices(self.skeleton, part)
+            self._done[a:b] = True
 
     def of_bones(self, bones: Sequence[int] | np.ndarray) -> np.ndarray:
         """(F, len(bones), 4, 4) the matrices of ``bones`` on every frame: only they and their ancestors
