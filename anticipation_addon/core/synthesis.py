@@ -1041,8 +1041,9 @@ def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float) 
     # slerped back; the body rooted as the paths are), which falls back to the mocap steadily; a straight
     # line back can pass inside the arm's fold.
     own = bpts[:, w_pts] + root_shift[:, None]
+    toward = [i for i, sg in enumerate(win.segs) if sg.kind in ("to_startle", "to_sustained")]
     back = np.isin(win.kinds, ("hold", "return"))[:, None] | _lines_that_whip(shoulders, wrists, own, bounds,
-                                                                              win.seg_idx, fps)
+                                                                              win.seg_idx, toward, fps)
     wrists = np.where(back[..., None], own, wrists)
     wrists = np.where(pts.after[:, None, None], moc_pts[:, w_pts], wrists)
     return _Paths(paths, {s: pa[:, j] for j, s in enumerate(SIDES)}, root_shift, wrists, bounds,
@@ -1050,11 +1051,12 @@ def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float) 
 
 
 def _lines_that_whip(shoulders: np.ndarray, lines: np.ndarray, own: np.ndarray, bounds: np.ndarray,
-                     seg_idx: np.ndarray, fps: float) -> np.ndarray:
+                     seg_idx: np.ndarray, toward: list[int], fps: float) -> np.ndarray:
     """(W, S) the frames of each blend segment and side whose straight hand path (Section V-A-1,
     ``lines`` (W, S, 3)) would turn the shoulder-wrist axis faster than :data:`LINE_AXIS_DEG_S` and
     than the blended arm's own wrist (``own``) turns it: there the hand takes the blended arm's way
-    (its rotations slerped between the same keys, so it meets them at the segment's ends) instead.
+    (its rotations slerped between the same keys, so it meets them at the segment's ends) instead,
+    for every segment of the approach (``toward``: the segments' indices) if for one of them.
     A straight line between two keys can pass the shoulder on the far side of the blended arm's
     sweep, or have to cover a large turn in a few frames; its axis then whips round (issue 11's
     speed budget)."""
@@ -1069,6 +1071,10 @@ def _lines_that_whip(shoulders: np.ndarray, lines: np.ndarray, own: np.ndarray, 
         return out
     line_peak, own_peak = peak_turn(lines), peak_turn(own)
     whip = (line_peak > LINE_AXIS_DEG_S) & (line_peak > own_peak)
+    # One way for the whole approach (recognition to the sustained key) of a side: switching at the
+    # startle key, which the blend passes moving, would jump the hand's velocity there.
+    approach = np.isin(seg_idx[bounds[:, 0]], toward)                          # (G,)
+    whip[approach] = whip[approach].any(axis=0)
     seg = np.searchsorted(bounds[:, 0], np.arange(len(seg_idx)), "right") - 1
     return whip[seg]
 
