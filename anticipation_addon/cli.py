@@ -14,13 +14,18 @@ Commands:
         large) change (Section III-C).  The threat is the file's threat Empty if it has one, else a
         volleyball at the head from in front on a frame with both feet planted.  Saves nothing.
     bake IN.blend -o OUT.blend [--armature NAME] [--threat NAME ...] [--new-threat KEY=VALUE,...] ...
-        [--no-physics | --physics [--tension T] [--transition return] [--no-anticipation]] [--no-startle]
-        [--report REPORT.json]
+        [--no-physics | [--tension T] [--transition return|search|auto] [--reaction-library NAME]
+        [--impulse-threshold N_S] [--no-anticipation]] [--no-startle] [--report REPORT.json]
         Bake each threat's anticipation (Sections V-A and V-B) into a new action on its armature, with
-        timeline markers and the threat's path, and save OUT.blend (the input is not modified).  With
-        ``--physics`` the impact is then simulated (Section V-C): the ragdoll's response keyed, blended
-        back to the capture, the ball's deflected flight keyed, markers ``:contact`` and ``:release``;
-        ``--no-anticipation`` simulates the same threat on the unmodified capture.  Off by default.
+        timeline markers and the threat's path, then simulate the impact (Section V-C, on by default;
+        ``--no-physics`` skips it, ``--physics`` is accepted and changes nothing): the ragdoll's
+        response keyed, the ball's deflected flight keyed, markers ``:contact`` and ``:release``; then
+        blended back to the capture (``--transition return``, the default without a library) or into
+        the best-matching frame of the reaction library ``--reaction-library NAME`` (the actions whose
+        custom property ``anticipation_reaction`` is NAME; ``search`` always, ``auto``, the default with
+        a library, when the contact impulse exceeds ``--impulse-threshold``, 30 N s), marker
+        ``:reaction``.  ``--no-anticipation`` simulates the same threat on the unmodified capture.  Save
+        OUT.blend (the input is not modified).
 
 Errors are one line on stderr and a non-zero exit code (2 for a bad input or argument, 1 for an
 internal error; ``ANTICIPATION_TRACEBACK=1`` shows its traceback); nothing is written on error: every
@@ -381,27 +386,42 @@ def format_bake_report(rep: dict) -> str:
 
 
 def _physics_options(args: argparse.Namespace):
-    """The impact's settings (an :class:`.adapters.impact.ImpactSettings`), None without ``--physics``;
-    CliError on options that contradict each other or are not available."""
+    """The impact's settings (an :class:`.adapters.impact.ImpactSettings`), None with ``--no-physics``;
+    CliError on options that contradict each other."""
     given = [flag for flag, on in (("--tension", args.tension is not None),
                                    ("--transition", args.transition is not None),
+                                   ("--reaction-library", args.reaction_library is not None),
+                                   ("--impulse-threshold", args.impulse_threshold is not None),
                                    ("--no-anticipation", args.no_anticipation)) if on]
     if args.physics and args.no_physics:
         raise CliError("--physics and --no-physics contradict each other: give one")
-    if not args.physics:
+    if args.no_physics:
         if given:
-            raise CliError(f"{', '.join(given)} needs --physics (the bake is kinematic by default)")
+            raise CliError(f"{', '.join(given)} needs the physics, which --no-physics turns off")
         return None
     tension = 0.5 if args.tension is None else args.tension
     if not (0.0 <= tension <= 1.0):
         raise CliError(f"--tension {tension:g} is outside 0..1 (0 relaxed, 1 tense)")
-    transition = args.transition or "return"
-    if transition != "return":
-        raise CliError(f"--transition {transition}: not available yet (it needs a reaction library); "
-                       "use --transition return")
+    library = args.reaction_library or ""
+    if args.reaction_library is not None and not library.strip():
+        raise CliError("--reaction-library needs a name (the actions' anticipation_reaction property)")
+    transition = args.transition or ("auto" if library else "return")
+    if transition == "search" and not library:
+        raise CliError("--transition search needs --reaction-library NAME (the reaction actions' "
+                       "anticipation_reaction property)")
+    if transition == "return" and library:
+        raise CliError(f"--reaction-library {library} is not used by --transition return: give "
+                       "--transition search or auto")
+    if args.impulse_threshold is not None and transition != "auto":
+        raise CliError(f"--impulse-threshold is used only by --transition auto (not {transition})")
     from .adapters.impact import ImpactSettings
+    from .adapters.reaction import DEFAULT_IMPULSE_THRESHOLD_N_S
 
-    return ImpactSettings(tension=tension, transition=transition, anticipation=not args.no_anticipation)
+    threshold = DEFAULT_IMPULSE_THRESHOLD_N_S if args.impulse_threshold is None else args.impulse_threshold
+    if not threshold >= 0.0:
+        raise CliError(f"--impulse-threshold {threshold:g} must be >= 0 N s")
+    return ImpactSettings(tension=tension, transition=transition, anticipation=not args.no_anticipation,
+                          reaction_library=library, impulse_threshold_n_s=threshold)
 
 
 def format_impact_report(name: str, imp: dict) -> str:
@@ -410,16 +430,19 @@ def format_impact_report(name: str, imp: dict) -> str:
         return f"physics: {name}: the ball touches nothing (no contact: the hold and the return stay)"
     impulse = sum(v * v for v in imp["impulse_n_s"]) ** 0.5
     d = ", ".join(f"{v:.2f}" for v in imp["ball_direction"])
+    reaction = imp.get("reaction")
+    after = (f"back on the capture at frame {imp['return_frame']}" if not reaction else
+             f"into the reaction {reaction['action']!r} at its frame {reaction['frame']:g} (cost "
+             f"{reaction['cost']:.3g}, blend {reaction['blend_frames']} frames)")
     return (f"physics: {name}: first touched {imp['first_touched']} at frame {imp['contact_frame']}, "
             f"impulse {impulse:.2f} N s, release frame {imp['release_frame']}, ball after "
-            f"{imp['ball_speed_m_s']:.1f} m/s along ({d}), deflected {imp['deflection_deg']:.0f} deg, "
-            f"back on the capture at frame {imp['return_frame']}"
+            f"{imp['ball_speed_m_s']:.1f} m/s along ({d}), deflected {imp['deflection_deg']:.0f} deg, {after}"
             + ("" if imp["anticipation"] else " (from the capture, without the anticipation)"))
 
 
 def cmd_bake(args: argparse.Namespace) -> int:
     """``bake``: bake threats' anticipation into new actions and save the result (Sections V-A, V-B),
-    with ``--physics`` the impact simulated (Section V-C)."""
+    the impact simulated unless ``--no-physics`` (Section V-C)."""
     import bpy
 
     from .adapters.bake import BakeError, bake_all, create_threat
@@ -434,6 +457,13 @@ def cmd_bake(args: argparse.Namespace) -> int:
     _ensure_registered()
     arm = find_armature(args.armature)
     scene = bpy.context.scene
+    if physics is not None and physics.reaction_library:
+        from .adapters.reaction import ReactionError, check_library
+
+        try:
+            check_library(arm, physics.reaction_library)
+        except ReactionError as exc:
+            raise CliError(str(exc)) from None
     names = list(dict.fromkeys(args.threat or []))
     for name in names:
         obj = bpy.data.objects.get(name)
@@ -471,7 +501,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
         if physics is not None:
             print(format_impact_report(rep["name"], rep["impact"]))
     if physics is None:
-        print("physics: off (the bake is the anticipation only; --physics also simulates the impact)")
+        print("physics: off (--no-physics: the bake is the anticipation only)")
     staged = None
     if report_path is not None:
         doc = {"input": args.blend, "output": args.output, "armature": arm.name,
@@ -545,17 +575,25 @@ def build_parser() -> argparse.ArgumentParser:
                    "front, +90 = from the left), elevation (deg), speed (m/s), size (0..1), ttc (s), "
                    "frame (impact frame, required); saved as threat, threat.001, ...")
     b.add_argument("--no-physics", action="store_true",
-                   help="kinematic bake only (the default for now)")
+                   help="kinematic bake only: the anticipation, no simulated impact")
     b.add_argument("--physics", action="store_true",
-                   help="simulate the impact (Section V-C): the ragdoll's response, the blend back to the "
-                   "capture and the ball's deflected flight are baked")
+                   help="simulate the impact (the default; kept for scripts that give it)")
     b.add_argument("--tension", type=float, metavar="T",
-                   help="with --physics: the body's tension, 0 (relaxed) to 1 (tense); default 0.5")
+                   help="the body's tension in the impact, 0 (relaxed) to 1 (tense); default 0.5")
     b.add_argument("--transition", choices=("return", "search", "auto"),
-                   help="with --physics: after the response, blend back to the capture (return, the "
-                   "default); search and auto (a reaction library) are not available yet")
+                   help="after the simulated response: blend back to the capture (return; the default "
+                   "without a library), into the best frame of the reaction library (search), or into it "
+                   "only when the contact impulse exceeds --impulse-threshold (auto; the default with "
+                   "--reaction-library)")
+    b.add_argument("--reaction-library", metavar="NAME",
+                   help="the reaction library: the actions whose custom property anticipation_reaction "
+                   "is NAME, on the same rig")
+    b.add_argument("--impulse-threshold", type=float, metavar="N_S",
+                   help="with --transition auto: the contact impulse (N s) above which the result goes "
+                   "into the reaction library; default 30")
     b.add_argument("--no-anticipation", action="store_true",
-                   help="with --physics: the same threat and physics on the unmodified capture")
+                   help="the same threat and physics on the unmodified capture (the with/without "
+                   "comparison)")
     b.add_argument("--no-startle", action="store_true", help="no startle before the sustained pose")
     b.add_argument("--report", metavar="REPORT.json", help="write the phases, balance and timings as JSON")
     b.set_defaults(func=cmd_bake)

@@ -703,13 +703,15 @@ def _simulate_impact(result: BakeResult, scene: bpy.types.Scene, settings: Impac
     simulation cannot run (the kinematic bake stays)."""
     try:
         imp = apply_impact(result, scene, tension=settings.tension, delay_s=settings.delay_s,
-                           transition=settings.transition, anticipation=settings.anticipation)
+                           transition=settings.transition, anticipation=settings.anticipation,
+                           reaction_library=settings.reaction_library,
+                           impulse_threshold_n_s=settings.impulse_threshold_n_s)
     except ImpactError as exc:
         raise BakeError(f"threat {result.threat_obj.name!r}: {exc}") from None
     rep = result.report
     rep.update(physics=True, impact=_finite(imp.as_dict()), action=result.action.name,
                warnings=rep["warnings"] + imp.warnings)
-    rep["frames"].update({k: result.markers.get(k) for k in ("contact", "release", "return")})
+    rep["frames"].update({k: result.markers.get(k) for k in ("contact", "release", "reaction", "return")})
 
 
 def _rate(seconds: float, compute: float) -> float | None:
@@ -777,11 +779,14 @@ def _resolve_threats(scene: bpy.types.Scene, armature: bpy.types.Object | None,
 
 
 def _physics_of(threat_obj: bpy.types.Object) -> ImpactSettings | bool:
-    """The threat's own physics settings (the Bake panel's Physics, Tension and Delay)."""
+    """The threat's own physics settings (the Bake panel's Physics, Tension, Delay, Transition, Reaction
+    Library and Impulse Threshold)."""
     pg = threat_obj.anticipation_threat
     if not pg.physics:
         return False
-    return ImpactSettings(tension=float(pg.tension), delay_s=float(pg.physics_delay))
+    return ImpactSettings(tension=float(pg.tension), delay_s=float(pg.physics_delay),
+                          transition=str(pg.transition), reaction_library=str(pg.reaction_library),
+                          impulse_threshold_n_s=float(pg.impulse_threshold))
 
 
 def bake_all(scene: bpy.types.Scene, armature: bpy.types.Object | None = None,

@@ -48,7 +48,7 @@ PREVIEW_TAG = "anticipation_preview"
 #: The bake's phases that get a timeline marker ``<threat>:<phase>``, in time order.
 PHASES: tuple[str, ...] = ("recognize", "startle", "sustain", "impact", "return")
 #: Markers of later stages (the physics' release) are removed with the bake's on re-bake and clear.
-ALL_MARKER_PHASES = PHASES + ("contact", "release")
+ALL_MARKER_PHASES = PHASES + ("contact", "release", "reaction")
 
 
 def marker_name(threat_name: str, phase: str) -> str:

@@ -10,6 +10,7 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 
 from ..adapters.bake import BakeError, bake_all, clear_bake, results_of
+from ..adapters.reaction import ReactionError, check_library
 from ..adapters.source import SourceError, source_of
 from ..adapters.threat_object import is_threat, scene_threats
 
@@ -51,6 +52,22 @@ class _Progress:
     def end(self) -> None:
         if self.wm is not None:
             self.wm.progress_end()
+
+
+def check_reactions(threats: list) -> None:
+    """BakeError, before anything is baked, for a threat whose transition needs a reaction library it
+    cannot use (Search without one; a library naming no action, empty, or of another rig)."""
+    for obj in threats:
+        pg = obj.anticipation_threat
+        needs = pg.transition == "search" or (pg.transition == "auto" and pg.reaction_library)
+        if not pg.physics or not needs:
+            continue
+        if pg.target is None or pg.target.type != "ARMATURE":
+            continue   # the bake says what is wrong with the target
+        try:
+            check_library(pg.target, pg.reaction_library)
+        except ReactionError as exc:
+            raise BakeError(f"threat {obj.name!r}: {exc}") from None
 
 
 def _phases(rep: dict) -> str:
@@ -105,6 +122,8 @@ class ANTICIPATION_OT_bake(bpy.types.Operator):
             armature, threats = self._threats(context)
             count = len(threats) if threats is not None else sum(
                 1 for t in scene_threats(scene) if t.anticipation_threat.target == armature)
+            check_reactions(threats if threats is not None else [
+                t for t in scene_threats(scene) if t.anticipation_threat.target == armature])
             progress = _Progress(context, count)
             try:
                 results = bake_all(scene, armature=armature, threats=threats, startle=startle,
@@ -122,10 +141,13 @@ class ANTICIPATION_OT_bake(bpy.types.Operator):
                                   f"{rep['timings_s']['total']:.2f} s")
             imp = rep.get("impact")
             if imp is not None:
+                reaction = imp.get("reaction")
+                after = (f"back on the motion capture from frame {imp['return_frame']}" if not reaction else
+                         f"into the reaction {reaction['action']!r} (its frame {reaction['frame']:g}) from "
+                         f"frame {rep['frames'].get('reaction')}")
                 self.report({"INFO"}, f"{r.threat_obj.name}: " + (
                     "the ball touches nothing" if imp["contact_frame"] is None else
-                    f"the ball hits the {imp['first_touched']} at frame {imp['contact_frame']}, "
-                    f"back on the motion capture from frame {imp['return_frame']}"))
+                    f"the ball hits the {imp['first_touched']} at frame {imp['contact_frame']}, {after}"))
         return {"FINISHED"}
 
 

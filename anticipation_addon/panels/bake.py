@@ -28,6 +28,15 @@ class ANTICIPATION_PT_bake(SidebarPanel, bpy.types.Panel):
             sub.active = pg.physics
             sub.prop(pg, "tension")
             sub.prop(pg, "physics_delay", text="Delay")
+            col = layout.column(align=True)
+            col.active = pg.physics
+            col.row(align=True).prop(pg, "transition", expand=True)
+            sub = col.column(align=True)
+            sub.active = pg.physics and pg.transition != "return"
+            sub.prop(pg, "reaction_library", text="Library", icon="ACTION")
+            row = sub.row(align=True)
+            row.active = pg.physics and pg.transition == "auto"
+            row.prop(pg, "impulse_threshold", text="Threshold (N s)")
         row = layout.row(align=True)
         row.operator("anticipation.bake", icon="RENDER_ANIMATION")
         row.operator("anticipation.clear_bake", text="Clear", icon="X")
@@ -57,6 +66,10 @@ class ANTICIPATION_PT_bake(SidebarPanel, bpy.types.Panel):
         if imp is not None:
             col.label(text="Physics: no contact" if imp.get("contact_frame") is None else
                       f"Physics: hits the {imp.get('first_touched')} at frame {imp.get('contact_frame')}")
+            reaction = imp.get("reaction")
+            if reaction:
+                col.label(text=f"Reaction: {reaction.get('action')} from its frame "
+                               f"{reaction.get('frame', 0):g}")
         bal = rep.get("balance", {})
         col.label(text=f"Balance: {bal.get('iterations', 0)} iterations"
                        + ("" if bal.get("converged", True) else ", NOT converged"))

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
+from ..adapters.reaction import DEFAULT_IMPULSE_THRESHOLD_N_S
 from ..adapters.threat_object import ThreatError, aim_object, update_display
 from ..core import threat as core_threat
 from ..core.threat import PRESETS
@@ -142,6 +143,12 @@ PRESET_ITEMS = [("custom", "Custom", "Radius and mass as entered")] + [
     (k, p.label, f"{p.label}: radius {p.radius * 100:.1f} cm, {p.mass:g} kg (size {p.size:.2f})")
     for k, p in PRESETS.items()
 ]
+TRANSITION_ITEMS = [
+    ("return", "Return", "Blend the simulated response back to the motion capture"),
+    ("search", "Search", "Blend into the best-matching frame of the reaction library"),
+    ("auto", "Auto", "Into the reaction library when the contact impulse exceeds the threshold, else "
+     "back to the motion capture"),
+]
 REGION_ITEMS = [
     ("auto", "Auto", "The head (the rules are made for impacts to the head)"),
     ("head", "Head", "The head's centre"),
@@ -188,15 +195,27 @@ class ANTICIPATION_PG_threat(bpy.types.PropertyGroup):
         update=_on_input,
         description="How far the desired centre of mass moves toward the threat to brace",
     )
-    physics: BoolProperty(name="Physics", default=False,
+    physics: BoolProperty(name="Physics", default=True,
                           description="Simulate the impact with Blender's rigid bodies after the "
-                          "anticipation, then blend back to the motion capture")
+                          "anticipation, then blend back to the motion capture or into a reaction")
     tension: FloatProperty(name="Tension", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
                            description="How firmly the character holds its pose against the hit: 0 relaxed, "
                            "1 tense (the joint springs' stiffness)")
     physics_delay: FloatProperty(name="Delay (s)", default=0.05, min=0.0, max=0.5, precision=3,
                                  description="The least time simulated after the first contact, before the "
                                  "return to the motion capture")
+    transition: EnumProperty(
+        name="Transition", items=TRANSITION_ITEMS, default="return",
+        description="What follows the simulated impact: the motion capture again, or a reaction clip")
+    reaction_library: StringProperty(
+        name="Reaction Library", default="",
+        description="The reaction library: the actions whose custom property anticipation_reaction is "
+        "this name (a stagger, a fall); Search and Auto blend into its best-matching frame")
+    impulse_threshold: FloatProperty(
+        name="Impulse Threshold (N s)", default=DEFAULT_IMPULSE_THRESHOLD_N_S, min=0.0, soft_max=200.0,
+        precision=1,
+        description="Auto: a contact impulse above this goes into the reaction library (a volleyball at "
+        "26 m/s gives about 7 N s, a 5 kg medicine ball at 30 m/s about 60 N s)")
     target_region: EnumProperty(name="Target Region", items=REGION_ITEMS, default="auto", update=_on_aim,
                                 description="The body region the threat is aimed at")
     azimuth: FloatProperty(
