@@ -34,7 +34,7 @@ def test_bake_a_threat_of_the_file_and_write_the_report(cli_blends, tmp_path):
     out, rep_path = tmp_path / "out.blend", tmp_path / "report.json"
     folder = cli_blends["threat"].parent
     inputs = digest(folder)
-    proc = run_cli(cli_blends["threat"], "-o", out, "--threat", "ball", "--report", rep_path)
+    proc = run_cli(cli_blends["threat"], "-o", out, "--threat", "ball", "--report", rep_path, "--no-physics")
     assert proc.returncode == 0, proc.stderr
     assert digest(folder) == inputs             # the input file is left byte for byte
     assert out.is_file()
@@ -71,7 +71,7 @@ def test_bake_a_threat_of_the_file_and_write_the_report(cli_blends, tmp_path):
     # baking the baked file again (the same --threat) bakes from the original and replaces the first
     # result: one result action, the same phases, one set of markers
     out2, rep2 = tmp_path / "again.blend", tmp_path / "again.json"
-    proc = run_cli(out, "-o", out2, "--threat", "ball", "--report", rep2)
+    proc = run_cli(out, "-o", out2, "--threat", "ball", "--report", rep2, "--no-physics")
     assert proc.returncode == 0, proc.stderr
     assert json.loads(rep2.read_text())["threats"][0]["frames"] == f
     bpy.ops.wm.open_mainfile(filepath=str(out2))
@@ -141,4 +141,59 @@ def test_size_0_and_1_at_the_same_frame_bake_two_results_and_change_nothing_else
     assert (small.size, big.size) == (0.0, 1.0)
     assert 0.0 < small.mass < big.mass
     assert bpy.data.objects[CMU].animation_data.action.name == rep["threats"][-1]["action"]
+    reset_blender()
+
+
+def test_physics_is_on_by_default_and_physics_is_a_no_op_alias(cli_blends, tmp_path):
+    """Without a flag the bake simulates the impact (contact and release marked, the report's impact);
+    ``--physics`` is accepted and gives the same keys."""
+    keys = []
+    for flag in ((), ("--physics",)):
+        out, rep_path = tmp_path / "phys.blend", tmp_path / "phys.json"
+        proc = run_cli(cli_blends["threat"], "-o", out, "--threat", "ball", "--report", rep_path, *flag)
+        assert proc.returncode == 0, proc.stderr
+        rep = json.loads(rep_path.read_text())
+        t = rep["threats"][0]
+        assert rep["physics"] is True and t["physics"] is True and "physics: off" not in proc.stdout
+        assert t["impact"]["contact_frame"] is not None and t["impact"]["transition"] == "return"
+        ensure_registered()
+        bpy.ops.wm.open_mainfile(filepath=str(out))
+        marks = {m.name for m in bpy.context.scene.timeline_markers}
+        assert {"ball:contact", "ball:release"} <= marks
+        arm = bpy.data.objects[CMU]
+        keys.append(action_keys(arm.animation_data.action, arm))
+    assert keys[0].keys() == keys[1].keys() and all(np.array_equal(keys[0][k], keys[1][k]) for k in keys[0])
+    reset_blender()
+
+
+def test_a_reaction_library_is_chosen_by_name(addon, tmp_path):
+    """``--reaction-library NAME`` (``auto`` by default with a library): a size-1 ball (4 kg) at 30 m/s
+    goes into the library made of two segments of the clip's own action (same rig; ``../shared/mocap``
+    has no fall clip), the report says which frame of which action, the saved file has the
+    ``:reaction`` marker and the library's actions unchanged."""
+    from conftest import import_clip
+    from test_reaction import SEGMENTS, STOP, segment
+
+    arm = import_clip(STOP)
+    arm_name = arm.name
+    source = arm.animation_data.action
+    for name, span in SEGMENTS.items():
+        segment(source, arm, name, *span, library="falls")
+    before = {n: action_keys(bpy.data.actions[n], arm) for n in SEGMENTS}
+    src = tmp_path / "lib.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(src))
+    out, rep_path = tmp_path / "out.blend", tmp_path / "rep.json"
+    proc = run_cli(src, "-o", out, "--new-threat", "size=1,speed=30,frame=250", "--reaction-library", "falls",
+                   "--report", rep_path)
+    assert proc.returncode == 0, proc.stderr
+    imp = json.loads(rep_path.read_text())["threats"][0]["impact"]
+    assert imp["transition"] == "reaction" and imp["reaction"]["action"] in SEGMENTS, imp
+    assert "into the reaction" in proc.stdout
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    arm = bpy.data.objects[arm_name]
+    marks = {m.name: m.frame for m in bpy.context.scene.timeline_markers}
+    assert marks["threat:reaction"] == imp["release_frame"] + imp["reaction"]["blend_frames"] + 1
+    for n, keys in before.items():
+        now = action_keys(bpy.data.actions[n], arm)
+        assert now.keys() == keys.keys() and all(np.array_equal(now[k], v) for k, v in keys.items())
     reset_blender()

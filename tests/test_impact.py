@@ -235,10 +235,10 @@ def test_a_scenes_own_rigid_body_world_is_kept(addon):
     assert _data_names() == names          # the result kept its name; nothing of the simulation is left
 
 
-def test_a_reaction_transition_is_not_available_yet_and_changes_nothing(addon):
+def test_search_without_a_library_or_an_unknown_transition_changes_nothing(addon):
     arm, scene, _thr, res = _bake(FIGHT, 90)
     before = action_keys(res.action, arm)
-    for transition, words in (("search", "not available yet"), ("fall", "must be one of")):
+    for transition, words in (("search", "needs a reaction library"), ("fall", "must be one of")):
         with pytest.raises(ImpactError, match=words):
             apply_impact(res, scene, transition=transition)
     assert action_keys(res.action, arm).keys() == before.keys()
@@ -249,22 +249,28 @@ def test_the_command_line_bakes_the_impact_with_and_without_the_anticipation(cli
     counts = {}
     for flag in ((), ("--no-anticipation",)):
         out, rep_path = tmp_path / "out.blend", tmp_path / "rep.json"
+        # Physics is the default: no --physics flag is needed.
         proc = run("bake", src, "-o", out, "--armature", CMU, "--new-threat", "target=head,frame=95,speed=26",
-                    "--physics", "--tension", "0.5", *flag, "--report", rep_path)
+                   "--tension", "0.5", *flag, "--report", rep_path)
         assert proc.returncode == 0, proc.stderr
         rep = json.loads(rep_path.read_text())
         imp = rep["threats"][0]["impact"]
         assert rep["physics"] is True and "physics: threat" in proc.stdout
+        assert imp["transition"] == "return" and imp["reaction"] is None
         counts[flag] = imp["first_touched"]
         assert imp["contact_frame"] is not None and imp["deflection_deg"] > 20.0
     assert counts[()] in ARMS and counts[("--no-anticipation",)] == "head"
 
 
 @pytest.mark.parametrize("args, words", [
-    (("--tension", "0.5"), "needs --physics"),
+    (("--no-physics", "--tension", "0.5"), "--no-physics turns off"),
     (("--physics", "--no-physics"), "contradict"),
-    (("--physics", "--tension", "2"), "outside 0..1"),
-    (("--physics", "--transition", "search"), "not available yet"),
+    (("--tension", "2"), "outside 0..1"),
+    (("--physics", "--transition", "search"), "needs --reaction-library"),
+    (("--transition", "return", "--reaction-library", "falls"), "not used by --transition return"),
+    (("--transition", "search", "--reaction-library", "falls", "--impulse-threshold", "5"),
+     "only by --transition auto"),
+    (("--reaction-library", "falls"), "no action is in the reaction library"),
 ])
 def test_the_command_lines_physics_flags_give_one_line_errors(cli_blends, tmp_path, args, words):
     proc = run("bake", cli_blends["clip"], "-o", tmp_path / "out.blend", *args)
