@@ -319,6 +319,41 @@ def test_an_impact_on_the_last_frames_warns_that_the_return_is_cut(walk, capfd):
     assert not [w for w in check_object(thr).warnings if "cut short" in w]
 
 
+def _other_rig_action():
+    """An action keyed on a one-chain armature (bones no role of the walk's rig maps to)."""
+    keep = bpy.context.view_layer.objects.active
+    other = chain_armature("Other", ["a", "b", "c"])
+    for f in (1, 20):
+        for pb in other.pose.bones:
+            pb.keyframe_insert("rotation_quaternion", frame=f)
+    bpy.context.view_layer.objects.active = keep
+    return other.animation_data.action
+
+
+@pytest.mark.parametrize("case, match", [
+    ("search without a library", r"needs a reaction library"),
+    ("a library naming no action", r"no action is in the reaction library 'falls'"),
+    ("an empty library", r"the reaction library 'falls' is empty"),
+    ("a library on another rig", r"the reaction action 'Other.*' \(library 'falls'\) is for another rig"),
+])
+def test_a_reaction_library_that_cannot_be_used_refuses_the_bake_and_changes_nothing(walk, case, match):
+    """Bake with the threat's Transition Search (or Auto with a library) checks the library before
+    anything is baked: one line saying what is wrong, and nothing of the user's changed."""
+    thr = add_threat(walk)
+    pg = thr.anticipation_threat
+    assert pg.physics and pg.transition == "return"          # a new threat: physics on, back to the capture
+    pg.transition = "search" if case == "search without a library" else "auto"
+    pg.reaction_library = "" if case == "search without a library" else "falls"
+    if case == "an empty library":
+        bpy.data.actions.new("empty fall")["anticipation_reaction"] = "falls"
+    elif case == "a library on another rig":
+        _other_rig_action()["anticipation_reaction"] = "falls"
+    before = state(walk, walk.animation_data.action)
+    text = _bake_refused(thr, match)
+    assert len(text.strip().splitlines()) == 1, text
+    assert state(walk, walk.animation_data.action) == before
+
+
 def _move(obj, point):
     m = obj.matrix_world.copy()
     m.translation = point

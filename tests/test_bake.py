@@ -301,8 +301,9 @@ def test_operator_bakes_every_threat_of_the_armature_without_ui(addon):
     arm = import_clip(EYES)
     scene = bpy.context.scene
     original = arm.animation_data.action
-    create_threat(arm, scene, frame=300, name="front")
-    create_threat(arm, scene, frame=500, azimuth_deg=90.0, name="left")
+    for t in (create_threat(arm, scene, frame=300, name="front"),
+              create_threat(arm, scene, frame=500, azimuth_deg=90.0, name="left")):
+        t.anticipation_threat.physics = False      # the kinematic bake's markers (physics adds two)
     for o in bpy.context.selected_objects:
         o.select_set(False)
     bpy.context.view_layer.objects.active = arm

@@ -95,6 +95,16 @@ CASES: dict[str, tuple[str, str]] = {
                                    "after the clip's start"),
     "TTC longer than the lead time": ("bake {clip} -o {tmp}/out.blend --new-threat frame=100,ttc=1",
                                       "leaves only 0.825 s after the clip's start"),
+    # the physics (on by default) and the reaction library
+    "--physics and --no-physics": ("bake {threat} -o {tmp}/out.blend --physics --no-physics", "contradict"),
+    "--no-physics with --transition": ("bake {threat} -o {tmp}/out.blend --no-physics --transition auto",
+                                       "--transition needs the physics, which --no-physics turns off"),
+    "search without a library": ("bake {threat} -o {tmp}/out.blend --transition search",
+                                 "--transition search needs --reaction-library NAME"),
+    "a library naming no action": ("bake {threat} -o {tmp}/out.blend --reaction-library falls",
+                                   "no action is in the reaction library 'falls'"),
+    "negative impulse threshold": ("bake {threat} -o {tmp}/out.blend --reaction-library falls "
+                                   "--impulse-threshold -1", "--impulse-threshold -1 must be >= 0 N s"),
 }
 
 

@@ -57,6 +57,7 @@ def _ours() -> dict[str, list[str]]:
 def test_a_reaim_after_a_bake_holds_on_every_frame_and_is_what_the_next_bake_uses(addon):
     arm, thr = _scene()
     scene = bpy.context.scene
+    thr.anticipation_threat.physics = False      # the kinematic bake's flight ends on the aimed point
     assert _bake(thr) == {"FINISHED"}
     first = arm.animation_data.action
     assert "The threat changed since this bake: Bake again to use it" not in _panel_labels()
@@ -83,6 +84,7 @@ def test_a_reaim_after_a_bake_holds_on_every_frame_and_is_what_the_next_bake_use
     _select(arm)
     assert bpy.ops.anticipation.add_threat(azimuth=math.radians(60.0)) == {"FINISHED"}
     fresh = bpy.context.active_object
+    fresh.anticipation_threat.physics = False
     np.testing.assert_allclose(np.array(fresh.matrix_world.translation), aimed, atol=1e-6)
     assert _bake(fresh) == {"FINISHED"}
     ref = action_keys(arm.animation_data.action, arm)
