@@ -5,6 +5,9 @@
 2. Render a few frames with the ground-projected COM and the support polygon drawn (Figs. 2 and 5).
 3. Bake an anticipation of a volleyball at the head (Sections III to V), save ``out/demo.blend`` and
    render a filmstrip like the paper's Fig. 1: mocap frames, blend frames and the pose at impact.
+4. On the walking sample, mid-stride: the impact simulated with the rigid-body ragdoll (Section V-C), a
+   filmstrip like Fig. 9 (coloured as Fig. 6) with the return frame by frame, the contact with and
+   without anticipation, and each bone's angular speed against the capture's (``tools/demo_impact.py``).
 
 Usage: ``python tools/demo.py [--blend sample_blends/guard.blend] [--out out] [--quick]``
 """
@@ -67,6 +70,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--blend", default=str(ROOT / "sample_blends" / "guard.blend"))
     p.add_argument("--out", default=str(ROOT / "out"))
     p.add_argument("--quick", action="store_true", help="smaller renders")
+    p.add_argument("--walk", default=str(ROOT / "sample_blends" / "walk.blend"),
+                   help="the walking sample for stage 4 (the impact)")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,6 +99,11 @@ def main(argv: list[str]) -> int:
 
     print("\n== 3. Anticipation bake (Sections III-V)")
     run_bake(obj, scene, out, size)
+
+    from demo_impact import run_impact  # tools/demo_impact.py
+
+    print("\n== 4. The impact: rigid-body ragdoll and return, mid-stride (Section V-C)")
+    run_impact(out, Path(args.walk))
     return 0
 
 

@@ -21,6 +21,7 @@ for the figure are removed afterwards, also on error.  Colours are Workbench obj
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 from collections.abc import Sequence
@@ -745,8 +746,73 @@ def render_balance_figure(obj: bpy.types.Object, scene: bpy.types.Scene, out_pat
     return write_png(out_path, img)
 
 
+# --------------------------------------------------------------------------------------------------------
+# Bone speeds (issue 11's speed budget, measured as the ``check`` command measures it)
+# --------------------------------------------------------------------------------------------------------
+
+@dataclass
+class BoneSpeeds:
+    """Each bone's angular speed (deg/s) on each frame of a bake result and of its capture.
+
+    ``result`` and ``capture`` are (F, B) on ``frames`` (F,), each the speed over the interval ending on
+    that frame (the first is NaN); ``bound`` is the speed budget (the larger of
+    :data:`..core.quality.BONE_SPEED_FACTOR` x the capture's fastest bone over [recognize, return] and
+    :data:`..core.quality.BONE_SPEED_MIN_DEG_S`); ``phases`` the threat's marker frames.
+    """
+
+    frames: np.ndarray
+    names: list[str]
+    result: np.ndarray
+    capture: np.ndarray
+    bound: float
+    phases: dict[str, float]
+    check: dict
+
+
+def bone_speed_series(result: bpy.types.Action, scene: bpy.types.Scene, pad_s: float = 0.25) -> BoneSpeeds:
+    """The angular speed of every bone of ``result`` and of its capture, frame by frame, from ``pad_s``
+    before the threat's recognition to ``pad_s`` after its return.
+
+    Read and measured by the ``check`` instrument itself (:class:`.check.Capture`,
+    :func:`.check.read_motion`, :func:`..core.quality.local_rotations` and
+    :func:`..core.quality.angular_velocity`: each bone's rotation relative to its parent, as Blender
+    evaluates it); the peak and bound are :func:`.check.check_result`'s.  The armature's action and the
+    scene's frame are restored.
+    """
+    from ..core import quality
+    from . import check
+
+    rep = check.check_result(result, scene)
+    arm = check.result_armature(result)
+    capture = check.Capture(arm, check.result_source(result), str(result.get(check.SOURCE_SLOT, "")), scene)
+    fps = scene.render.fps / scene.render.fps_base
+    phases = dict(rep["phases"])
+    for name in ("contact", "release"):
+        m = scene.timeline_markers.get(f"{rep['threat']}:{name}")
+        if m is not None:
+            phases[name] = float(m.frame)
+    pad = int(math.ceil(pad_s * fps))
+    frames = capture.frames
+    lo = int(np.searchsorted(frames, phases["recognize"] - pad - 1e-6))
+    hi = int(np.searchsorted(frames, phases["return"] + pad + 1e-6))
+    with check._Restore(arm, scene):
+        compat.assign_action(arm, result, None)
+        pts, mats, _ = check.read_motion(arm, scene, frames[lo:hi])
+    res = capture.motion_of(pts, mats, frames[lo:hi])
+
+    def speeds(rot: np.ndarray) -> np.ndarray:
+        out = np.full(rot.shape[:2], np.nan)
+        out[1:] = np.linalg.norm(quality.angular_velocity(rot, fps), axis=-1)
+        return out
+
+    fig = rep["figures"]["bone_speed"]
+    return BoneSpeeds(frames=frames[lo:hi], names=list(capture.names), result=speeds(res.rot),
+                      capture=speeds(capture.motion.rot[lo:hi]), bound=float(fig["bound"]), phases=phases,
+                      check=rep)
+
+
 __all__ = [
-    "Cell", "Figure4", "FigureError", "FigureThreat", "at_azimuth", "balance_cells", "bound_meshes",
-    "default_frame", "figure_threat", "mesh_parts", "pose_world_matrices", "posed", "render_balance_figure",
-    "render_cells", "render_figure4", "with_size",
+    "BoneSpeeds", "Cell", "Figure4", "FigureError", "FigureThreat", "at_azimuth", "balance_cells",
+    "bone_speed_series", "bound_meshes", "default_frame", "figure_threat", "mesh_parts",
+    "pose_world_matrices", "posed", "render_balance_figure", "render_cells", "render_figure4", "with_size",
 ]

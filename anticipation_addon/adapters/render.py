@@ -109,12 +109,47 @@ def make_marker_object(name: str, location: Sequence[float], radius: float, colo
     return obj
 
 
+def make_caption_object(name: str, body: str, color: Sequence[float], scene: bpy.types.Scene,
+                        height_frac: float = 0.055, top_frac: float = 0.03) -> bpy.types.Object:
+    """A line of text centred at the top of ``scene``'s camera view, ``height_frac`` of the image high.
+
+    The text is parented to the camera just beyond its near clip plane, so it is drawn in front of
+    everything and stays in place when the camera moves.  ValueError if the scene has no camera.
+    """
+    cam = scene.camera
+    if cam is None:
+        raise ValueError(f"scene {scene.name!r} has no camera to put a caption in front of")
+    frame = np.array([tuple(v) for v in cam.data.view_frame(scene=scene)], float)
+    depth = max(cam.data.clip_start * 4.0, 1e-3)
+    if cam.data.type != "ORTHO":
+        frame *= depth / abs(frame[0, 2])
+    top, bottom = frame[:, 1].max(), frame[:, 1].min()
+    size = height_frac * (top - bottom)
+    cu = bpy.data.curves.new(name, "FONT")
+    cu.body = body
+    cu.size = size
+    cu.align_x = "CENTER"
+    cu.align_y = "TOP"
+    cu[_TAG] = True
+    mat = bpy.data.materials.new(name)
+    mat.diffuse_color = _rgba(color)
+    mat[_TAG] = True
+    cu.materials.append(mat)
+    obj = bpy.data.objects.new(name, cu)
+    obj.color = _rgba(color)
+    obj[_TAG] = True
+    overlay_collection(scene).objects.link(obj)
+    obj.parent = cam
+    obj.location = (float(frame[:, 0].mean()), float(top - top_frac * (top - bottom)), -depth)
+    return obj
+
+
 def _remove_object(obj: bpy.types.Object) -> None:
-    mesh = obj.data if obj.type == "MESH" else None
+    mesh = obj.data if obj.type in ("MESH", "FONT") else None
     mats = [m for m in (mesh.materials if mesh else []) if m is not None and m.get(_TAG)]
     bpy.data.objects.remove(obj, do_unlink=True)
     if mesh is not None and mesh.users == 0:
-        bpy.data.meshes.remove(mesh)
+        (bpy.data.meshes if isinstance(mesh, bpy.types.Mesh) else bpy.data.curves).remove(mesh)
     for m in mats:
         if m.users == 0:
             bpy.data.materials.remove(m)

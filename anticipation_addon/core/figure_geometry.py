@@ -343,6 +343,22 @@ def side_by_side(tiles: Sequence[np.ndarray], gap: int = 4,
     return strip
 
 
+def stacked(rows: Sequence[np.ndarray], gap: int = 8,
+            background: Sequence[int] = (255, 255, 255)) -> np.ndarray:
+    """Images of any size pasted top to bottom, left-aligned, ``gap`` pixels apart, into one (H, W, 3)."""
+    if not rows:
+        raise ValueError("stacked needs at least one image")
+    width = max(r.shape[1] for r in rows)
+    height = sum(r.shape[0] for r in rows) + gap * (len(rows) - 1)
+    img = np.empty((height, width, 3), dtype=np.uint8)
+    img[...] = np.asarray(background, dtype=np.uint8)[:3]
+    y = 0
+    for r in rows:
+        img[y: y + r.shape[0], : r.shape[1]] = r[..., :3]
+        y += r.shape[0] + gap
+    return img
+
+
 __all__ = ["LEAD_S", "ROLE_RADIUS_M", "TRAIL_S", "OrthoView", "body_segments", "capsules",
            "compose_grid", "cross_bars", "floor_disc", "nose_direction", "ortho_view", "polygon_face",
-           "rotation_z", "shade", "side_by_side", "threat_geometry", "uv_sphere"]
+           "rotation_z", "shade", "side_by_side", "stacked", "threat_geometry", "uv_sphere"]
