@@ -129,25 +129,32 @@ def _ball(threat: Threat | rd.Ball) -> rd.Ball:
     raise RagdollError(f"the threat must be a Threat or a ragdoll Ball, not {type(threat).__name__}")
 
 
+#: The capsule hull's unit template, per end: two rings of 8 (the equator and 45 degrees toward the pole),
+#: then the pole; as (end index, ring cosine, ring sine, x, y) per vertex.
+_RING = np.arange(8) * (2.0 * math.pi / 8.0)
+_CAPSULE_TEMPLATE = np.array(
+    [row for e in (0, 1)
+     for row in [(e, math.cos(lat), math.sin(lat), math.cos(a), math.sin(a))
+                 for lat in (0.0, math.pi / 4.0) for a in _RING] + [(e, 0.0, 1.0, 0.0, 0.0)]])
+
+
 def _capsule_mesh(name: str, ends: np.ndarray, radius: float) -> bpy.types.Mesh:
     """A mesh whose convex hull is the capsule around ``ends`` (2, 3) of ``radius`` (vertices only)."""
-    k = np.arange(8) * (2.0 * math.pi / 8.0)
-    ring = np.stack([np.cos(k), np.sin(k)], axis=1)
     axis = ends[1] - ends[0]
     length = float(np.linalg.norm(axis))
     z = axis / length if length > 1e-9 else np.array([0.0, 0.0, 1.0])
     x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
-    verts = []
-    for end, sign in ((ends[0], -1.0), (ends[1], 1.0)):
-        for lat in (0.0, math.pi / 4.0):
-            c, s = math.cos(lat), math.sin(lat)
-            for u, v in ring:
-                verts.append(end + radius * (c * (u * x + v * y) + sign * s * z))
-        verts.append(end + sign * radius * z)
+    t = _CAPSULE_TEMPLATE
+    end = t[:, 0].astype(int)
+    sign = np.where(end == 0, -1.0, 1.0)
+    verts = (ends[end] + radius * (t[:, 1:2] * (t[:, 3:4] * x + t[:, 4:5] * y)
+                                   + (sign * t[:, 2])[:, None] * z))
     mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata([tuple(v) for v in verts], [], [])
+    mesh.vertices.add(len(verts))
+    mesh.vertices.foreach_set("co", verts.astype(np.float32).ravel())
+    mesh.update()
     return mesh
 
 
@@ -253,6 +260,11 @@ def _rigid(ob: bpy.types.Object, mass: float, groups: list[bool], shape: str, re
     rb.collision_collections = groups
 
 
+def default_substeps(fps: float) -> int:
+    """Bullet substeps per frame at ``fps``: substeps of about :data:`SUBSTEP_S`."""
+    return max(1, int(math.ceil(1.0 / (fps * SUBSTEP_S) - 1e-3)))
+
+
 def _check_settings(tension: float, delay_s: float, max_s: float, substeps: int | None,
                     iterations: int) -> None:
     """RagdollError on a tension outside 0..1, a negative delay, no simulated time, or no steps."""
@@ -341,7 +353,7 @@ def simulate(arm: bpy.types.Object, scene: bpy.types.Scene, action: bpy.types.Ac
     rag = rd.build(model, world_units[start + 1], kinematic)    # the pose Bullet builds its joints at
     bodies_anim = rag.body_matrices(world_m)
     _hold_lifted_feet(rag, bodies_anim, planted, i_s)
-    substeps = substeps or max(1, int(math.ceil(1.0 / (fps * SUBSTEP_S) - 1e-3)))
+    substeps = substeps or default_substeps(fps)
     t_prep = time.perf_counter()
 
     window = bpy.context.window
