@@ -10,6 +10,10 @@ Sections (each a function registered with :func:`section`; add more the same way
 - ``write``: a new action with one key per frame per channel of every bone:
   ``bpy_extras.anim_utils.bake_action`` against :func:`anticipation_addon.adapters.action_io.write_action`.
 
+- ``ragdoll``: the rigid-body impact (Section V-C): ragdoll build, simulation real-time factor against
+  Blender's bare stepping of the same world, readback and the whole physics bake, at the substeps that
+  keep the joint gap under 0.5 cm (``tools/bench_ragdoll.py``, which also runs alone).
+
 Each timing is the best of a few runs.  The clips are read from ``../shared/mocap`` (or
 ``$ANTICIPATION_MOCAP``); when that folder is absent the script says so and exits 0.
 """
@@ -303,6 +307,14 @@ def bench_bake(path: Path) -> None:
 
     print(line("bake, cold (first bake of a freshly loaded clip)", cold))
     print(line("bake, warm (re-bake after moving the threat; the unchanged clip's analysis reused)", warm))
+
+
+@section("ragdoll", "rigid-body impact: build, real-time factor vs bare stepping, readback, bake (Sec. V-C)")
+def bench_ragdoll(path: Path) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bench_ragdoll as br
+
+    br.main(["--clip", path.stem, "--repeat", "3"])
 
 
 def main(argv: list[str] | None = None) -> int:

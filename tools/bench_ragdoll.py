@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             chosen, fastest = (sub, it), t
     why = f"the fastest with the gap under {GAP_LIMIT_M * 100:g} cm and the default's first body touched"
     report(run, chosen or default, why if chosen else "the bake's default", args.repeat)
-    if chosen != default:
+    if chosen is not None and chosen != default:
         report(run, default, "the bake's default", args.repeat)
     physics_bake(thr, scene, args.repeat)
     sys.stdout.flush()
