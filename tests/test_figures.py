@@ -7,6 +7,7 @@ the user's file, action and scene left exactly as they were."""
 from __future__ import annotations
 
 import hashlib
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -314,3 +315,99 @@ def test_ortho_view_frames_every_point_below_the_caption():
     assert np.all(local[:, 1] >= -half_h + margin * view.scale - 1e-9)
     assert np.all(local[:, 1] <= half_h - (caption + margin) * view.scale + 1e-9)
     assert np.isclose(local[:, 1].min(), -half_h + margin * view.scale)   # resting on the bottom margin
+
+
+def test_stacked_puts_rows_top_to_bottom_left_aligned():
+    from anticipation_addon.core.figure_geometry import stacked
+
+    a = np.full((3, 5, 3), 10, np.uint8)
+    b = np.full((2, 8, 3), 200, np.uint8)
+    img = stacked([a, b], gap=4, background=(255, 255, 255))
+    assert img.shape == (3 + 4 + 2, 8, 3)
+    assert (img[:3, :5] == 10).all() and (img[:3, 5:] == 255).all()     # the narrower row, padded right
+    assert (img[3:7] == 255).all() and (img[7:] == 200).all()
+
+
+def test_caption_sits_at_the_top_of_the_camera_view_and_goes_with_the_overlays(clip_arm, tmp_path):
+    """A caption is text of its colour (white here, on the empty scene's dark background) in the top band of
+    the render, centred; clear_overlays removes it, its curve and its material."""
+    from mathutils import Matrix, Vector
+
+    from anticipation_addon.adapters import render
+
+    scene = bpy.context.scene
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    eye = Vector((0.0, -800.0, 300.0))          # the CMU clip is in centimetre-like units
+    aim = (Vector((0, 0, 100)) - eye).to_track_quat("-Z", "Y").to_matrix().to_4x4()
+    cam.matrix_world = Matrix.Translation(eye) @ aim
+    scene.render.resolution_x, scene.render.resolution_y = 200, 160   # the caption frames the render's aspect
+    before = _datablocks()
+    render.make_caption_object("cap", "CAPTION", (1.0, 1.0, 1.0, 1.0), scene, height_frac=0.08)
+    path = render.render_frames(scene, [40], tmp_path, "cap", resolution=(200, 160))[0]
+    img = render.read_png(path)[..., :3].astype(int)
+    text = img.sum(axis=-1) > 450
+    rows = np.flatnonzero(text.any(axis=1))
+    assert len(rows) and rows.min() < 0.05 * 160 + 3 and rows.max() < 0.2 * 160, rows
+    cols = np.flatnonzero(text[: int(0.2 * 160)].any(axis=0))
+    assert abs((cols.min() + cols.max()) / 2 - 100) < 10            # centred
+    render.clear_overlays()
+    after = _datablocks()
+    assert after["curves"] == before["curves"] and after["materials"] == before["materials"]
+    assert after["objects"] == before["objects"]
+
+
+def test_bone_speeds_are_the_angles_blender_evaluates_between_frames(clip_arm):
+    """bone_speed_series gives, for each bone, the angle (deg) between its parent-relative rotations on
+    successive frames times the frame rate, for the bake and for the capture, as measured here from each
+    pose bone's evaluated matrix with mathutils; the budget is the check's rule."""
+    from anticipation_addon import compat
+    from anticipation_addon.adapters.bake import bake_threat, create_threat
+    from anticipation_addon.adapters.figures import bone_speed_series
+    from anticipation_addon.core import quality
+
+    scene = bpy.context.scene
+    arm = clip_arm
+    source = arm.animation_data.action
+    res = bake_threat(create_threat(arm, scene, frame=150, speed=26.0, startle=True, name="ball"), scene)
+    s = bone_speed_series(res.action, scene)
+    fps = scene.render.fps / scene.render.fps_base
+    assert s.frames[0] <= res.markers["recognize"] and s.frames[-1] >= res.markers["return"]
+    names = ["LeftForeArm", "RightArm", "Head", "Hips"]
+    names = [n for n in names if n in arm.pose.bones] or [arm.pose.bones[5].name]
+    cols = [s.names.index(n) for n in names]
+    peak = int(np.nanargmax(s.result[:, cols].max(axis=1)))
+    picks = s.frames[[1, len(s.frames) // 2, peak, -1]]
+
+    def measured(action, frame: float) -> dict[str, float]:
+        compat.assign_action(arm, action)
+        out = {}
+        rots = []
+        for f in (frame - 1, frame):
+            scene.frame_set(int(f))
+            rots.append({n: _local(arm.pose.bones[n]) for n in names})
+        for n in names:
+            out[n] = math.degrees(rots[0][n].rotation_difference(rots[1][n]).angle) * fps
+        return out
+
+    for f in picks:
+        i = int(np.searchsorted(s.frames, f))
+        for label, action, data in (("result", res.action, s.result), ("capture", source, s.capture)):
+            ref = measured(action, f)
+            for n in names:
+                # The check takes the angle from the trace of float32 matrices: about 1 deg/s of noise
+                # on a bone that barely turns (0.06 degrees a frame at 120 fps).
+                assert abs(data[i, s.names.index(n)] - ref[n]) < 3.0 + 0.01 * ref[n], (label, n, f)
+    compat.assign_action(arm, res.action)
+    win = (s.frames >= s.phases["recognize"]) & (s.frames <= s.phases["return"])
+    fastest = float(np.nanmax(s.capture[win]))
+    assert s.bound == pytest.approx(max(quality.BONE_SPEED_FACTOR * fastest, quality.BONE_SPEED_MIN_DEG_S),
+                                    rel=1e-6)
+
+
+def _local(pb):
+    m = pb.matrix.to_3x3().normalized()
+    if pb.parent is not None:
+        m = pb.parent.matrix.to_3x3().normalized().inverted() @ m
+    return m.to_quaternion()

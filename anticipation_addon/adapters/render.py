@@ -114,7 +114,9 @@ def make_caption_object(name: str, body: str, color: Sequence[float], scene: bpy
     """A line of text centred at the top of ``scene``'s camera view, ``height_frac`` of the image high.
 
     The text is parented to the camera just beyond its near clip plane, so it is drawn in front of
-    everything and stays in place when the camera moves.  ValueError if the scene has no camera.
+    everything and stays in place when the camera moves.  It is placed for the scene's current resolution
+    (make it after setting the render size, e.g. in :func:`render_frames`' ``before_frame``).  ValueError
+    if the scene has no camera.
     """
     cam = scene.camera
     if cam is None:
