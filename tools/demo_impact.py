@@ -253,12 +253,12 @@ def speeds_plot(res: BakeResult, scene: bpy.types.Scene, path: Path) -> Path | N
         ax.axhline(s.bound, color=PHYSICS[:3], ls="--", lw=1.2, label=f"budget {s.bound:.0f} deg/s")
         ax.set_title(f"{title}: fastest bone {np.nanmax(peak):.0f} deg/s over recognition to return")
         ax.set_ylabel("angular speed (deg/s)")
-        ax.legend(loc="upper right", fontsize=8)
-        for name in ("recognize", "impact", "contact", "release", "return"):
-            if name in ph:
+        ax.legend(loc="center right", fontsize=8)
+        for k, name in enumerate(("recognize", "impact", "contact", "release", "return")):
+            if name in ph:    # labels staggered: impact, contact and release are a few frames apart
                 ax.axvline(ph[name], color="0.3", lw=0.6, ls=":")
-                ax.text(ph[name], 0.98, f" {name}", transform=ax.get_xaxis_transform(), fontsize=7,
-                        va="top", color="0.3")
+                ax.text(ph[name], 0.98 - 0.08 * (k % 3), f" {name}", transform=ax.get_xaxis_transform(),
+                        fontsize=7, va="top", color="0.3")
     axes[1].set_xlabel(f"frame ({res.timing.fps:g} fps); shaded: anticipation (orange), physics (red), "
                        f"blend (grey)")
     fig.savefig(path, dpi=110)
