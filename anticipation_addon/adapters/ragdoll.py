@@ -182,10 +182,9 @@ def _key(obj: bpy.types.Object, action_name: str, curves: list[tuple[str, int, n
 def _quaternions(m: np.ndarray) -> np.ndarray:
     """(F, 4) sign-continuous unit quaternions (w, x, y, z) of rotation matrices (F, 3, 3)."""
     q = matrices_to_quaternions(m)
-    for i in range(1, len(q)):
-        if q[i] @ q[i - 1] < 0:
-            q[i] = -q[i]
-    return q
+    flip = np.ones(len(q))
+    flip[1:] = np.where(np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0, -1.0, 1.0)
+    return q * np.cumprod(flip)[:, None]     # each flips when it turns away from the one before, flipped
 
 
 def _transform_curves(mats: np.ndarray, frames: np.ndarray) -> list:
@@ -458,7 +457,13 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
                               + [("rigid_body.kinematic", 0, np.array([fs - 1, fs], float),
                                   np.array([1.0, 0.0]))]))
     bob.location = pos[0].tolist()
-    # Joints with the tension schedule keyed on their springs.
+    # Joints with the tension schedule keyed on their springs.  Known limitation: once the keyed gains
+    # change (the relaxation after the tense phase) two runs can differ by up to about 2 cm, more often
+    # on a loaded machine: Blender hands the new gains to Bullet on a frame that depends on its threads
+    # (constant gains: 0 of 79 repeated runs differ; the relaxing schedule: 25-38 of 79 with four busy
+    # processes, the first difference always inside the ramp).  Keying the Empties' location too (so
+    # the depsgraph orders their animation before the simulation) did not change it; setting the gains
+    # from Python between frames crashes Blender (exit 139).
     contact_s = 0.0 if predicted is None else max(0.0, (predicted - fs) / fps)
     sched = rd.tension_schedule(tension, contact_s)
     key_frames = np.array([fs + t * fps for t, _w in sched])
