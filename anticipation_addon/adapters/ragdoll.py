@@ -50,7 +50,10 @@ from .rig_read import RigError, scene_fps
 
 #: Substep length (s) the default substeps per frame aim at: 5 substeps at 120 fps, 20 at 30 fps.
 SUBSTEP_S: float = 1.0 / 600.0
-SOLVER_ITERATIONS: int = 10
+#: Bullet's solver iterations per substep.  On cmu_02_01_walk at 120 fps (volleyball, 26 m/s) 5 keeps the
+#: joint gap at 0.25 cm (10: 0.17 cm) and the same forearm struck; fewer substeps (2 or 3 a frame) keep the
+#: gap under 0.5 cm too but make higher tension no longer yield less and the keys miss the bodies by 0.4 mm.
+SOLVER_ITERATIONS: int = 5
 #: Restitution of the ball (a volleyball bounces back at about 0.7 of its speed off a hard floor) and
 #: of the bodies (soft tissue); Bullet multiplies the two.
 BALL_RESTITUTION: float = 0.7
@@ -129,25 +132,32 @@ def _ball(threat: Threat | rd.Ball) -> rd.Ball:
     raise RagdollError(f"the threat must be a Threat or a ragdoll Ball, not {type(threat).__name__}")
 
 
+#: The capsule hull's unit template, per end: two rings of 8 (the equator and 45 degrees toward the pole),
+#: then the pole; as (end index, ring cosine, ring sine, x, y) per vertex.
+_RING = np.arange(8) * (2.0 * math.pi / 8.0)
+_CAPSULE_TEMPLATE = np.array(
+    [row for e in (0, 1)
+     for row in [(e, math.cos(lat), math.sin(lat), math.cos(a), math.sin(a))
+                 for lat in (0.0, math.pi / 4.0) for a in _RING] + [(e, 0.0, 1.0, 0.0, 0.0)]])
+
+
 def _capsule_mesh(name: str, ends: np.ndarray, radius: float) -> bpy.types.Mesh:
     """A mesh whose convex hull is the capsule around ``ends`` (2, 3) of ``radius`` (vertices only)."""
-    k = np.arange(8) * (2.0 * math.pi / 8.0)
-    ring = np.stack([np.cos(k), np.sin(k)], axis=1)
     axis = ends[1] - ends[0]
     length = float(np.linalg.norm(axis))
     z = axis / length if length > 1e-9 else np.array([0.0, 0.0, 1.0])
     x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
-    verts = []
-    for end, sign in ((ends[0], -1.0), (ends[1], 1.0)):
-        for lat in (0.0, math.pi / 4.0):
-            c, s = math.cos(lat), math.sin(lat)
-            for u, v in ring:
-                verts.append(end + radius * (c * (u * x + v * y) + sign * s * z))
-        verts.append(end + sign * radius * z)
+    t = _CAPSULE_TEMPLATE
+    end = t[:, 0].astype(int)
+    sign = np.where(end == 0, -1.0, 1.0)
+    verts = (ends[end] + radius * (t[:, 1:2] * (t[:, 3:4] * x + t[:, 4:5] * y)
+                                   + (sign * t[:, 2])[:, None] * z))
     mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata([tuple(v) for v in verts], [], [])
+    mesh.vertices.add(len(verts))
+    mesh.vertices.foreach_set("co", verts.astype(np.float32).ravel())
+    mesh.update()
     return mesh
 
 
@@ -172,10 +182,9 @@ def _key(obj: bpy.types.Object, action_name: str, curves: list[tuple[str, int, n
 def _quaternions(m: np.ndarray) -> np.ndarray:
     """(F, 4) sign-continuous unit quaternions (w, x, y, z) of rotation matrices (F, 3, 3)."""
     q = matrices_to_quaternions(m)
-    for i in range(1, len(q)):
-        if q[i] @ q[i - 1] < 0:
-            q[i] = -q[i]
-    return q
+    flip = np.ones(len(q))
+    flip[1:] = np.where(np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0, -1.0, 1.0)
+    return q * np.cumprod(flip)[:, None]     # each flips when it turns away from the one before, flipped
 
 
 def _transform_curves(mats: np.ndarray, frames: np.ndarray) -> list:
@@ -251,6 +260,11 @@ def _rigid(ob: bpy.types.Object, mass: float, groups: list[bool], shape: str, re
     rb.use_margin = True
     rb.collision_margin = MARGIN_M
     rb.collision_collections = groups
+
+
+def default_substeps(fps: float) -> int:
+    """Bullet substeps per frame at ``fps``: substeps of about :data:`SUBSTEP_S`."""
+    return max(1, int(math.ceil(1.0 / (fps * SUBSTEP_S) - 1e-3)))
 
 
 def _check_settings(tension: float, delay_s: float, max_s: float, substeps: int | None,
@@ -341,7 +355,7 @@ def simulate(arm: bpy.types.Object, scene: bpy.types.Scene, action: bpy.types.Ac
     rag = rd.build(model, world_units[start + 1], kinematic)    # the pose Bullet builds its joints at
     bodies_anim = rag.body_matrices(world_m)
     _hold_lifted_feet(rag, bodies_anim, planted, i_s)
-    substeps = substeps or max(1, int(math.ceil(1.0 / (fps * SUBSTEP_S) - 1e-3)))
+    substeps = substeps or default_substeps(fps)
     t_prep = time.perf_counter()
 
     window = bpy.context.window
@@ -443,7 +457,13 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
                               + [("rigid_body.kinematic", 0, np.array([fs - 1, fs], float),
                                   np.array([1.0, 0.0]))]))
     bob.location = pos[0].tolist()
-    # Joints with the tension schedule keyed on their springs.
+    # Joints with the tension schedule keyed on their springs.  Known limitation: once the keyed gains
+    # change (the relaxation after the tense phase) two runs can differ by up to about 2 cm, more often
+    # on a loaded machine: Blender hands the new gains to Bullet on a frame that depends on its threads
+    # (constant gains: 0 of 79 repeated runs differ; the relaxing schedule: 25-38 of 79 with four busy
+    # processes, the first difference always inside the ramp).  Keying the Empties' location too (so
+    # the depsgraph orders their animation before the simulation) did not change it; setting the gains
+    # from Python between frames crashes Blender (exit 139).
     contact_s = 0.0 if predicted is None else max(0.0, (predicted - fs) / fps)
     sched = rd.tension_schedule(tension, contact_s)
     key_frames = np.array([fs + t * fps for t, _w in sched])
