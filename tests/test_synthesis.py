@@ -508,6 +508,14 @@ def test_hands_move_on_straight_lines_within_each_blend_segment(runs, case, fps)
         wrist = run.world[:, model.skeleton.index(model.role_map[f"wrist_{s}"][0]), :3, 3]
         shoulder = run.world[:, model.skeleton.index(model.role_map[f"shoulder_{s}"][0]), :3, 3]
         reach = np.linalg.norm(wrist - shoulder, axis=1).max()
+        if s in run.syn.blended_hands:
+            # The hand took the blended arm's way: a straight line between its keys, paced evenly, would
+            # have whipped the shoulder-wrist axis round (past 250 deg/s) in some segment of the approach.
+            fastest = max(_line_axis_speed(wrist, shoulder, frames, a, b, run.fps)
+                          for name, a, b in segments(run)[:-2])
+            if fastest <= 250.0:
+                problems.append(f"{s} hand off its lines though they turn the arm at {fastest:.0f} deg/s")
+            continue
         for name, a, b in segments(run):
             ii = np.flatnonzero((frames >= a - 1e-6) & (frames <= b + 1e-6))
             if len(ii) < 3 or name.startswith("hold_end"):
@@ -527,6 +535,22 @@ def test_hands_move_on_straight_lines_within_each_blend_segment(runs, case, fps)
                 problems.append(f"{s} wrist {name}: {dev.max() * 100:.1f} cm off the "
                                 f"{length * mpu * 100:.0f} cm line on frame {frames[ii[np.argmax(dev)]]:g}")
     assert not problems, "; ".join(problems)
+
+
+def _line_axis_speed(wrist: np.ndarray, shoulder: np.ndarray, frames: np.ndarray, a: float, b: float,
+                     fps: float) -> float:
+    """The fastest turn (deg/s) of the shoulder-wrist axis if the wrist went straight, at an eased pace
+    (smoothstep), from its position at frame ``a`` to ``b`` while the shoulder moves as it does."""
+    ii = np.flatnonzero((frames >= a - 1e-6) & (frames <= b + 1e-6))
+    if len(ii) < 3:
+        return 0.0
+    x = (frames[ii] - frames[ii[0]]) / (frames[ii[-1]] - frames[ii[0]])
+    pace = x * x * (3.0 - 2.0 * x)
+    line = wrist[ii[0]] + pace[:, None] * (wrist[ii[-1]] - wrist[ii[0]])
+    axis = line - shoulder[ii]
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    cos = np.clip(np.sum(axis[1:] * axis[:-1], axis=1), -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)).max() * fps)
 
 
 # ----------------------------------------------------------------------------------------------------

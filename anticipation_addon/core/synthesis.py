@@ -209,6 +209,7 @@ class Synthesis:
     com_des: np.ndarray             # (W, 3)
     margin_m: np.ndarray            # (W,) support margin of the COM after balance, metres
     feet: dict[str, np.ndarray] = field(default_factory=dict)   # side -> (W, K, 3) foot points after balance
+    blended_hands: tuple[str, ...] = ()  # sides whose hand takes the blended arm's way, not lines (V-A-1)
     stats: dict[str, float] = field(default_factory=dict)
 
 
@@ -1323,8 +1324,10 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
         redo, n_redo = _polygons({s: p[com_des.hung] for s, p in feet_pts.items()}, ground, max_h)
         polys, n_poly = _merge_polygons(polys, n_poly, com_des.hung, redo, n_redo)
     margins = padded_margins(com[:, :2], polys, n_poly) * mpu
+    blended = paths.arm_blend[np.isin(win.kinds, ("to_startle", "to_sustained"))].any(axis=0)
     return Synthesis(frames=win.frames, pose=pose, timing=t, support_side=support, key_frames=win.key_frames,
                      com=com, com_des=com_des.des, margin_m=margins, feet=feet_pts,
+                     blended_hands=tuple(s for j, s in enumerate(SIDES) if blended[j]),
                      stats={"balance_shift_max_m": float(np.abs(shift).max() * mpu),
                             "balance_iterations": float(iterations),
                             "return_s": float((t.ret - t.hold_end) / t.fps)})
