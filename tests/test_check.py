@@ -134,6 +134,44 @@ def test_angular_speed_of_a_bone_keyed_at_a_known_rate():
     assert b["pass"] is (5.0 * fps <= b["bound"])
 
 
+def test_a_simulated_impact_is_judged_by_its_markers():
+    """A physics bake (Section V-C) is marked ``contact`` and ``release``: a bone spun fast between them
+    (the ball's hit) is left out of the speed bound, the same spin elsewhere is flagged, and the return is
+    measured from the release."""
+    from anticipation_addon.adapters import check
+
+    arm = import_clip(WALK)
+    scene = bpy.context.scene
+    fps = scene.render.fps / scene.render.fps_base
+    cap = _capture(arm)
+    name = cap.names[cap.body.joints["elbow_r"]]            # the right forearm bone
+    phases = {"recognize": 100, "sustain": 140, "impact": 150, "return": 220}
+
+    def spin_between(lo: int, hi: int):
+        def edit(action):
+            fc = _fcurves(action, arm, f'pose.bones["{name}"].rotation_euler')[0]
+            co = np.empty(2 * len(fc.keyframe_points), np.float32)
+            fc.keyframe_points.foreach_get("co", co)
+            frames = co[0::2]
+            # 30 degrees a frame (3,600 deg/s at 120 fps) from lo to hi, then held there
+            co[1::2] += np.radians(30.0) * np.clip(frames - lo, 0, hi - lo)
+            fc.keyframe_points.foreach_set("co", co)
+            fc.update()
+        return edit
+
+    arm.pose.bones[name].rotation_mode = "XYZ"
+    inside = _fake_result(arm, {**phases, "contact": 151, "release": 158}, spin_between(151, 157), "hit")
+    rep = check.check_result(inside, scene, cap)
+    b = rep["figures"]["bone_speed"]
+    assert rep["phases"]["contact"] == 151 and rep["phases"]["release"] == 158
+    assert b["pass"] and b["value"] < 30.0 * fps / 2, b
+    assert all(not 150 <= w["frame"] <= 157 for w in b["worst"])
+    outside = _fake_result(arm, dict(phases), spin_between(120, 126), "kin")
+    b = check.check_result(outside, scene, cap)["figures"]["bone_speed"]
+    assert not b["pass"] and b["worst"][0]["bone"] == name
+    assert b["worst"][0]["deg_s"] >= 0.9 * 30.0 * fps          # the spin, on top of the capture's own turn
+
+
 def _root_step(arm, cap, world: tuple[float, float, float], at: int):
     """An edit moving the root bone by ``world`` metres (world axes) from frame ``at`` on."""
     root = cap.names[cap.body.pelvis_bone]

@@ -170,8 +170,9 @@ class _Restore:
 
 
 def phases_of(scene: bpy.types.Scene, threat: str, result: bpy.types.Action, fps: float) -> dict[str, float]:
-    """The phase frames from the threat's markers; the hold's end from the bake's stored timing (else the
-    paper's third of a second after the impact).  CheckError when a marker is missing."""
+    """The phase frames from the threat's markers (with ``contact`` and ``release`` after a simulated
+    impact); the hold's end from the bake's stored timing (else the paper's third of a second after the
+    impact).  CheckError when a marker is missing."""
     marks = {m.name: float(m.frame) for m in scene.timeline_markers}
     out: dict[str, float] = {}
     for p in PHASES:
@@ -180,6 +181,9 @@ def phases_of(scene: bpy.types.Scene, threat: str, result: bpy.types.Action, fps
             out[p] = marks[name]
         elif p != "startle":
             raise CheckError(f"the marker {name!r} is missing: bake the threat again")
+    for p in ("contact", "release"):           # a simulated impact's (Section V-C), when there was one
+        if f"{threat}:{p}" in marks:
+            out[p] = marks[f"{threat}:{p}"]
     hold = None
     try:
         hold = json.loads(str(result[REPORT]))["timing"]["hold_end"] if result.get(REPORT) else None

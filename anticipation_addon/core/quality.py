@@ -618,7 +618,21 @@ class _Window:
 
     @property
     def hold(self) -> int:
+        """Where the return starts: the release of a simulated impact (Section V-C), else the hold's end."""
+        if "release" in self.phases:
+            return self.at("release")
         return self.at("hold_end") if "hold_end" in self.phases else self.at("impact")
+
+    @property
+    def moves(self) -> np.ndarray:
+        """Indices of the frame-to-frame steps in [recognize, return] that the speed bounds judge: all but
+        those touching a simulated impact (from the frame before the contact to the release), where the
+        ball's hit sets the speed (Section V-C), not the synthesis."""
+        steps = np.arange(self.w0, max(self.w1, self.w0 + 1))
+        if "contact" in self.phases and "release" in self.phases:
+            c, r = self.at("contact"), self.at("release")
+            steps = steps[(steps < c - 1) | (steps >= r)]
+        return steps if len(steps) else np.arange(self.w0, self.w0 + 1)
 
 
 def _trimmed(capture: Motion, result: Motion, bm: BodyMap, phases: dict[str, float], fps: float,
@@ -648,12 +662,13 @@ def _bone_speed_figures(w: _Window, om_res: np.ndarray, om_cap: np.ndarray) -> d
     """Each bone's peak angular speed over [recognize, return] against the capture's fastest bone."""
     names, frames = w.bm.names, w.frames
     sp_res, sp_cap = np.linalg.norm(om_res, axis=-1), np.linalg.norm(om_cap, axis=-1)
-    peak_res, peak_cap = sp_res[w.win].max(0), sp_cap[w.win].max(0)
+    rows = w.moves
+    peak_res, peak_cap = sp_res[rows].max(0), sp_cap[w.win].max(0)
     cap_fast = float(peak_cap.max())
     bound = max(BONE_SPEED_FACTOR * cap_fast, BONE_SPEED_MIN_DEG_S)
     order = np.argsort(-peak_res)[:5]
     worst = [{"bone": names[b], "deg_s": float(peak_res[b]), "capture_deg_s": float(peak_cap[b]),
-              "frame": float(frames[w.w0 + int(np.argmax(sp_res[w.win, b]))])} for b in order]
+              "frame": float(frames[rows[int(np.argmax(sp_res[rows, b]))]])} for b in order]
     return {"bone_speed": _figure("bone_speed", float(peak_res.max()), bound, float(peak_res.max()) <= bound,
                                   "deg/s", capture_fastest=cap_fast,
                                   capture_fastest_bone=names[int(np.argmax(peak_cap))], worst=worst)}
@@ -695,10 +710,11 @@ def _seam_and_pelvis_figures(w: _Window, om_res: np.ndarray, om_cap: np.ndarray)
     pel = w.bm.pelvis_bone
     pv_res = np.linalg.norm(np.diff(heads_res[:, pel], axis=0), axis=-1) * fps
     pv_cap = np.linalg.norm(np.diff(heads_cap[:, pel], axis=0), axis=-1) * fps
-    pr, pc = float(pv_res[w.win].max()), float(pv_cap[w.win].max())
+    rows = w.moves
+    pr, pc = float(pv_res[rows].max()), float(pv_cap[w.win].max())
     pb = PELVIS_FACTOR * pc + PELVIS_ADD_M_S
     figs["pelvis_speed"] = _figure("pelvis_speed", pr, pb, pr <= pb, "m/s", capture=pc, bone=names[pel],
-                                   frame=float(frames[w.w0 + int(np.argmax(pv_res[w.win]))]))
+                                   frame=float(frames[rows[int(np.argmax(pv_res[rows]))]]))
     return figs
 
 
