@@ -14,7 +14,7 @@ so that a mistake of the synthesis's role map or body model cannot hide in its o
   the capture at the key, plus a floor (:data:`SEAM_FLOOR_M_S`, :data:`SEAM_FLOOR_DEG_S`); and the
   pelvis's peak speed against ``1.25 x the capture's + 0.5 m/s``;
 * **feet** (Section III-B) -- each foot's lowest contact point above the floor (the capture's own floor
-  under that foot: the 5th percentile of its lowest point over the clip) at the sustain key and at the
+  under that foot: where the capture's foot rests, :func:`foot_floors`) at the sustain key and at the
   impact, within 1 cm; on the frames where the capture has that foot planted, how far the result's foot
   rises above the capture's and slides (horizontally, relative to the capture's own foot) from where it
   was when the plant began, each within 1 cm; each foot's peak speed in the return (after the hold)
@@ -33,8 +33,9 @@ so that a mistake of the synthesis's role map or body model cannot hide in its o
   :data:`RETURN_GROWTH_TOL_DEG` a frame is flagged).
 
 Lengths are in the rig's units and converted with ``metres_per_unit`` (the character's height over the
-rig's height in units, :func:`stature_units`), never 1 unit = 1 m.  Mocap feet have no heel joint: each
-foot gets a heel point carried by its foot bone (:func:`heel_offsets`).
+rig's height in units, :func:`stature_units`), never 1 unit = 1 m.  Mocap feet have no heel joint and mostly
+end at the ball: each foot gets a heel point carried by its foot bone and a toe tip carried by its toe
+bone (:func:`heel_offsets`).
 """
 
 from __future__ import annotations
@@ -77,7 +78,16 @@ RETURN_FOOT_FACTOR = 1.25
 PLANT_HEIGHT_M = 0.03
 PLANT_SPEED_M_S = 0.4
 SUPPORT_HEIGHT_M = 0.03
-#: The floor under a foot: this percentile of its lowest point over the whole capture.
+#: The floor under a foot is where the capture rests that foot around the frame measured: the median of
+#: its lowest point over the frames within FLOOR_WINDOW_S where it is still (its centre slower than
+#: FLOOR_STILL_M_S) and in the lower half of its heights (not a foot held still in the air), or over the
+#: FLOOR_MIN_STILL such frames nearest in time; with fewer in the whole capture, the FLOOR_PERCENTILE of
+#: its lowest point.  The captures' floors are not level planes: a standing foot rests 2-4 cm higher at
+#: one end of a walk than at the other (the CMU walks, the Eyes, JAPAN sneak), and a low percentile over
+#: every frame reads the swing's dips; either would read the capture's own standing foot as in the air.
+FLOOR_STILL_M_S = 0.2
+FLOOR_WINDOW_S = 0.5
+FLOOR_MIN_STILL = 5
 FLOOR_PERCENTILE = 5.0
 #: Balance: a margin this much below the capture's (numerical noise) still counts as not worse.
 MARGIN_TOL_M = 0.001
@@ -300,34 +310,64 @@ def foot_bone(bm: BodyMap, side: str) -> int:
     return a if a < bm.n_bones else a - bm.n_bones
 
 
+def toe_bone(bm: BodyMap, side: str) -> int:
+    """The bone whose tail is the foot's last point (the toe bone, or the foot bone on a rig without one)."""
+    t = bm.joints[f"toe_{side}"]
+    return t - bm.n_bones if t >= bm.n_bones else t
+
+
+#: Ankle to the tip of the toes, horizontally, as a fraction of stature: three quarters of the foot's
+#: length, 0.152 H (Drillis & Contini 1966, as tabulated by Winter, Fig. 4.1), the ankle standing about a
+#: quarter of the foot from the heel.  Most mocap feet end at the ball (0.06-0.075 H ahead of the ankle
+#: on the seven clips), some straight under the ankle: without a toe point a foot rolling onto its toes
+#: would read as off the floor, and the support polygon would stop short of the toes.
+TOE_REACH = 0.75 * 0.152
+
+
 def heel_offsets(bm: BodyMap, pose: np.ndarray, world_mats: np.ndarray) -> np.ndarray:
-    """(2, 3) each foot's heel in its foot bone's frame (left, then right): the ankle dropped to the foot's
-    lowest point on a standing frame (``pose`` (2B, 3) points, ``world_mats`` (B, 4, 4) the bones' world
-    matrices), since mocap rigs have no heel joint."""
-    out = np.empty((2, 3))
+    """(4, 3) each foot's heel in its foot bone's frame (left, then right), then its toe tip in its toe
+    bone's frame (:func:`toe_bone`): the ankle dropped to the foot's lowest point, and the point at sole
+    level :data:`TOE_REACH` ahead of the ankle (or the foot's last point, if further), on a standing frame
+    (``pose`` (2B, 3) points, ``world_mats`` (B, 4, 4) the bones' world matrices), since mocap rigs have no
+    heel joint and their feet mostly end at the ball."""
+    out = np.empty((4, 3))
+    h = stature_units(bm, pose)
+    left = pose[bm.joints["hip_l"]] - pose[bm.joints["hip_r"]]
+    facing = np.cross(left, [0.0, 0.0, 1.0])
+    facing[2] = 0.0
+    facing /= max(float(np.linalg.norm(facing)), 1e-300)
     for k, s in enumerate(SIDES):
-        heel = pose[bm.joints[f"ankle_{s}"]].copy()
-        heel[2] = pose[bm.feet[s], 2].min()
-        inv = np.linalg.inv(world_mats[foot_bone(bm, s)])
-        out[k] = inv[:3, :3] @ heel + inv[:3, 3]
+        ankle = pose[bm.joints[f"ankle_{s}"]]
+        sole = float(pose[bm.feet[s], 2].min())
+        heel = ankle.copy()
+        heel[2] = sole
+        ahead = pose[bm.joints[f"toe_{s}"]] - ankle
+        ahead[2] = 0.0
+        reach = float(np.linalg.norm(ahead))
+        fwd = ahead / reach if reach >= 0.02 * h else facing
+        tip = ankle + fwd * max(TOE_REACH * h, reach)
+        tip[2] = sole
+        for row, bone, pt in ((k, foot_bone(bm, s), heel), (2 + k, toe_bone(bm, s), tip)):
+            inv = np.linalg.inv(world_mats[bone])
+            out[row] = inv[:3, :3] @ pt + inv[:3, 3]
     return out
 
 
 def with_heels(bm: BodyMap) -> BodyMap:
-    """``bm`` whose feet also have their heels, the points after the bones' heads and tails: ``2B``
-    (left) and ``2B + 1`` (right), as :func:`heel_points` gives them."""
+    """``bm`` whose feet also have their heels and toe tips, the points after the bones' heads and tails:
+    heels ``2B`` (left) and ``2B + 1`` (right), toe tips ``2B + 2`` and ``2B + 3``, as :func:`heel_points`
+    gives them."""
     nb = bm.n_bones
-    feet = {s: np.append(bm.feet[s], 2 * nb + k) for k, s in enumerate(SIDES)}
+    feet = {s: np.append(bm.feet[s], [2 * nb + k, 2 * nb + 2 + k]) for k, s in enumerate(SIDES)}
     return BodyMap(names=bm.names, pelvis_bone=bm.pelvis_bone, joints=dict(bm.joints), feet=feet)
 
 
 def heel_points(bm: BodyMap, offsets: np.ndarray, world_mats: np.ndarray) -> np.ndarray:
-    """(F, 2, 3) the heels carried by the foot bones' world matrices (F, B, 4, 4)."""
-    out = np.empty((len(world_mats), 2, 3))
-    for k, s in enumerate(SIDES):
-        m = world_mats[:, foot_bone(bm, s)]
-        out[:, k] = np.einsum("fij,j->fi", m[:, :3, :3], offsets[k]) + m[:, :3, 3]
-    return out
+    """(F, 4, 3) the heels carried by the foot bones' world matrices (F, B, 4, 4), then the toe tips by
+    the toe bones' (:func:`heel_offsets`)."""
+    bones = [foot_bone(bm, s) for s in SIDES] + [toe_bone(bm, s) for s in SIDES]
+    m = world_mats[:, bones]
+    return np.einsum("fkij,kj->fki", m[..., :3, :3], offsets) + m[..., :3, 3]
 
 
 #: Thigh and shank lengths as fractions of stature (Drillis & Contini 1966, as tabulated by Winter,
@@ -591,7 +631,7 @@ class _Window:
     phases: dict[str, float]
     fps: float
     mpu: float
-    floors: dict[str, float]
+    floors: dict[str, np.ndarray]   # side -> (F,) the floor under the foot (m) on each frame
 
     @property
     def frames(self) -> np.ndarray:
@@ -621,6 +661,35 @@ class _Window:
         return self.at("hold_end") if "hold_end" in self.phases else self.at("impact")
 
 
+def foot_floors(capture: Motion, bm: BodyMap, fps: float, metres_per_unit: float) -> dict[str, np.ndarray]:
+    """Side -> (F,) the floor (m) under each foot of ``capture`` (every frame of the clip) on each frame:
+    where the capture rests that foot around then (:data:`FLOOR_WINDOW_S`), the floor the feet are
+    measured against (Section III-B)."""
+    mpu = float(metres_per_unit)
+    out = {}
+    for s in SIDES:
+        pts = capture.points[:, bm.feet[s]] * mpu
+        low = pts[..., 2].min(1)
+        nf = len(low)
+        v = np.linalg.norm(np.gradient(pts.mean(1), axis=0), axis=-1) * fps if nf >= 2 else np.zeros(nf)
+        still = np.flatnonzero((v < FLOOR_STILL_M_S) & (low <= np.median(low)))
+        if len(still) < FLOOR_MIN_STILL:
+            out[s] = np.full(nf, float(np.percentile(low, FLOOR_PERCENTILE)))
+            continue
+        half = FLOOR_WINDOW_S * fps
+        lo = np.searchsorted(still, np.arange(nf) - half - 1e-9)
+        hi = np.searchsorted(still, np.arange(nf) + half + 1e-9)
+        floor = np.empty(nf)
+        for k in range(nf):
+            if hi[k] - lo[k] >= FLOOR_MIN_STILL:
+                floor[k] = np.median(low[still[lo[k]:hi[k]]])
+            else:
+                near = still[np.argsort(np.abs(still - k), kind="stable")[:FLOOR_MIN_STILL]]
+                floor[k] = np.median(low[near])
+        out[s] = floor
+    return out
+
+
 def _trimmed(capture: Motion, result: Motion, bm: BodyMap, phases: dict[str, float], fps: float,
              metres_per_unit: float, ball: np.ndarray | None) -> _Window:
     """The window [recognize - READ_PAD, return + READ_PAD] of both motions; the floor under each foot
@@ -630,8 +699,7 @@ def _trimmed(capture: Motion, result: Motion, bm: BodyMap, phases: dict[str, flo
     if nf < 3:
         raise QualityError("too few frames to measure")
     mpu = float(metres_per_unit)
-    floors = {s: float(np.percentile(capture.points[:, bm.feet[s], 2].min(1) * mpu, FLOOR_PERCENTILE))
-              for s in SIDES}
+    floors = foot_floors(capture, bm, fps, mpu)
     whole = _Window(capture, result, None, bm, phases, fps, mpu, floors)
     lo, hi = max(0, whole.w0 - READ_PAD), min(nf, whole.w1 + READ_PAD + 1)
     j = int(np.searchsorted(np.asarray(result.frames, float), frames[lo] - 1e-6))
@@ -641,7 +709,7 @@ def _trimmed(capture: Motion, result: Motion, bm: BodyMap, phases: dict[str, flo
     return _Window(capture=Motion(frames[lo:hi], capture.points[lo:hi], capture.rot[lo:hi]),
                    result=Motion(frames[lo:hi], result.points[j:j + hi - lo], result.rot[j:j + hi - lo]),
                    ball=None if ball is None else np.asarray(ball, float)[j:j + hi - lo],
-                   bm=bm, phases=phases, fps=fps, mpu=mpu, floors=floors)
+                   bm=bm, phases=phases, fps=fps, mpu=mpu, floors={s: f[lo:hi] for s, f in floors.items()})
 
 
 def _bone_speed_figures(w: _Window, om_res: np.ndarray, om_cap: np.ndarray) -> dict[str, dict]:
@@ -740,9 +808,10 @@ def _feet_figures(w: _Window) -> dict[str, dict]:
         floor = w.floors[s]
         for key in ("sustain", "impact"):
             k = w.at(key)
-            h = float(low_r[k] - floor)
+            h = float(low_r[k] - floor[k])
             figs[f"foot_height_{key}_{s}"] = _figure("foot_height", h, FOOT_TOL_M, abs(h) <= FOOT_TOL_M, "m",
-                                                     capture=float(low_c[k] - floor), frame=float(frames[k]))
+                                                     capture=float(low_c[k] - floor[k]),
+                                                     frame=float(frames[k]))
         vh_c = np.linalg.norm(np.gradient(cen_c[:, :2], axis=0), axis=-1) * fps
         planted = ((low_c - floor) <= PLANT_HEIGHT_M) & (vh_c <= PLANT_SPEED_M_S)
         lift, slide, lift_f, slide_f, n_planted = _planted_lift_and_slide(w, planted, low_r, low_c,
@@ -772,7 +841,8 @@ def _balance_figures(w: _Window, pts_r: dict[str, np.ndarray], pts_c: dict[str, 
             for motion, pts in ((w.result, pts_r), (w.capture, pts_c)):
                 c = com({n: v[k:k + 1] for n, v in pts.items()}, table)[0] * mpu
                 support = [motion.points[k, w.bm.feet[s]] * mpu for s in SIDES
-                           if motion.points[k, w.bm.feet[s], 2].min() * mpu - w.floors[s] <= SUPPORT_HEIGHT_M]
+                           if motion.points[k, w.bm.feet[s], 2].min() * mpu - w.floors[s][k]
+                           <= SUPPORT_HEIGHT_M]
                 margins.append(support_margin(c[:2], np.vstack(support)[:, :2]) if support else float("nan"))
             mr, mc = margins
             if np.isnan(mr):
