@@ -27,8 +27,15 @@ import numpy as np
 from . import body, rules
 from .balance import PELVIS_SCALE_M, BalanceResult, Targets, balance, rule_residuals
 from .caches import remember
-from .contact import HEIGHT_TOL_M, clamp_into_polygon, support_margin, support_polygon
-from .fk import world_matrices
+from .contact import (
+    HEIGHT_TOL_M,
+    clamp_into_polygon,
+    foot_floors,
+    foot_points,
+    support_margin,
+    support_polygon,
+)
+from .fk import channels_from_pose_matrices, world_matrices
 from .frame import FRAME_CUES, character_frame
 from .pose import SIDES, Moves, PointRig, PoseState
 from .rig import RigModel
@@ -424,40 +431,191 @@ def startle_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, thr
     return rig.to_channels(state, channels)
 
 
-def plant_feet(model: RigModel, world: np.ndarray, world_ahead: np.ndarray, channels: PoseChannels,
-               planted: dict[str, bool], ground: float) -> tuple[np.ndarray | None, PoseChannels, list[str]]:
-    """The origination pose with both feet planted (Section III-B).
+class AnticipationError(ValueError):
+    """A threat on a frame the anticipation cannot answer (Section III-B: a foot in a deliberate upward
+    motion, both feet in the air, a foot that does not come down before the clip ends)."""
 
-    If one foot is off the ground, the root moves as the mocap moves over the look-ahead
-    (``world_ahead``: the look-ahead frame's world matrices) and the free foot is placed at its
-    look-ahead ground position (X, Y from the look-ahead, its lowest contact point on the floor) with
-    leg IK; the planted foot stays.  Returns (new world matrices or None if unchanged, channels, notes).
+
+#: How long (s) after the impact frame a foot in the air may take to land: a walking or running swing
+#: lands within it (0.35-0.45 s; a sneaking step up to 0.9 s); a foot longer in the air is in a kick, a
+#: hop or a jump.
+LANDING_MAX_S: float = 1.0
+#: A foot whose lowest contact point is further than this (m) from its floor (above it; a free foot also
+#: under it) is put on the floor at the key (Section III-B: both feet on the ground; half of issue 11's
+#: 1 cm, so the core's and the ``check`` instrument's foot models, a few mm apart, both see it down).
+FLOOR_TOL_M: float = 0.005
+#: A free foot takes the flattest of the mocap's planted frames within this time (s) of its landing:
+#: the sole as the mocap puts it down (heel strike to foot flat), not the heel strike's raised toe.
+FOOT_FLAT_S: float = 0.12
+#: The root's look-ahead motion is cut short where it would take a hip further than this fraction of
+#: its leg's length from that leg's ankle (the reach the leg IK can meet without lifting the foot).
+ROOT_REACH: float = 0.98
+
+
+def _side_name(s: str) -> str:
+    return "left" if s == "l" else "right"
+
+
+def landing_frame(planted: np.ndarray, start: int, limit: int) -> int | None:
+    """The first index ``>= start`` and ``<= limit`` where ``planted`` (F,) is set, or None."""
+    hit = np.flatnonzero(np.asarray(planted[start:limit + 1], bool))
+    return None if len(hit) == 0 else start + int(hit[0])
+
+
+def foot_sources(planted: dict[str, np.ndarray], fi: int, ahead: int, fps: float, frames: np.ndarray,
+                 strict: bool = True, notes: list[str] | None = None) -> dict[str, int]:
+    """Side -> the clip frame index whose foot pose each foot takes in the origination (Section III-B).
+
+    A foot planted at the impact index ``fi`` keeps its own pose there.  A free foot takes the pose of
+    its look-ahead frame ``ahead`` if the mocap has it down by then, else of the frame where the mocap
+    next puts it down: its look-ahead ground position, with the sole as the mocap plants it, and where
+    the mocap's foot goes on standing after the impact, so the synthesis can hold it without a slide.
+    When both feet are in the air, or a free foot does not land within :data:`LANDING_MAX_S` of the
+    impact (a kick, a hop, a jump, or the end of the clip), the paper's technique cannot bring the foot
+    down (Section III-B): with ``strict`` that raises :class:`AnticipationError` (in the animator's
+    words); otherwise such a foot takes its look-ahead frame (:func:`plant_feet` puts it on the floor
+    there) and the message goes to ``notes``.
     """
-    free = [s for s in SIDES if not planted[s]]
-    if not free:
+    at = f"frame {frames[fi]:g}"
+
+    def refuse(msg: str) -> None:
+        if strict:
+            raise AnticipationError(msg)
+        if notes is not None:
+            notes.append(msg.split(": the anticipation")[0] + ": put it down at its look-ahead position")
+
+    if not any(bool(planted[s][fi]) for s in SIDES):
+        refuse(f"on {at} both feet are in the air (a jump or a kick): the anticipation needs a foot on "
+               f"the ground at the impact; pick an impact frame where one foot stands")
+    limit = min(len(frames) - 1, fi + int(np.ceil(LANDING_MAX_S * fps)))
+    out = {}
+    for s in SIDES:
+        if planted[s][fi]:
+            out[s] = fi
+            continue
+        j = landing_frame(planted[s], min(ahead, len(frames) - 1), limit)
+        if j is None:
+            end = " before the clip ends" if limit == len(frames) - 1 else f" within {LANDING_MAX_S:g} s"
+            refuse(f"on {at} the {_side_name(s)} foot is in the air and does not come down{end} (a kick "
+                   f"or a hop in progress): the anticipation needs both feet on the ground at the impact; "
+                   f"pick an impact frame where that foot is down or about to land")
+            j = min(ahead, len(frames) - 1)
+        out[s] = j
+    return out
+
+
+def flattest_frame(model: RigModel, world: np.ndarray, planted: np.ndarray, j: int, side: str,
+                   fps: float) -> int:
+    """The frame from ``j`` on, within :data:`FOOT_FLAT_S` and while ``planted`` (F,) holds, where the
+    mocap's ``side`` foot lies flattest (the least spread in height of its contact points): where the
+    sole is down after the landing at ``j`` (Section III-B)."""
+    n = max(1, int(round(FOOT_FLAT_S * fps)))
+    stop = j + 1
+    while stop < min(len(planted), j + n + 1) and planted[stop]:
+        stop += 1
+    heights = model.foot_points(world[j:stop])[side][..., 2]
+    return j + int(np.argmin(np.ptp(heights, axis=1)))
+
+
+def _subtree(skel, root: int) -> np.ndarray:
+    """``root`` and every bone below it (indices)."""
+    out, todo = [], [root]
+    while todo:
+        b = todo.pop()
+        out.append(b)
+        todo.extend(skel.children(b))
+    return np.array(sorted(out), int)
+
+
+def _root_offset(hips: dict[str, np.ndarray], targets: dict[str, np.ndarray], reach: dict[str, float],
+                 offsets: np.ndarray) -> np.ndarray:
+    """The first of the root's candidate ``offsets`` (K, 3) (the mocap's root motion from the look-ahead
+    on) that keeps each hip within :data:`ROOT_REACH` of its leg's length from its ankle target, or where
+    none does, the one that over-reaches least (the body is then lowered for the rest)."""
+    worst = np.zeros(len(offsets))
+    for s in SIDES:
+        d = np.linalg.norm(hips[s][None] + offsets - targets[s][None], axis=1)
+        worst = np.maximum(worst, d / max(reach[s], 1e-300))
+    ok = worst <= ROOT_REACH
+    return offsets[int(np.argmax(ok)) if ok.any() else int(np.argmin(worst))]
+
+
+def plant_feet(model: RigModel, world: np.ndarray, world_ahead: np.ndarray, channels: PoseChannels,
+               planted: dict[str, bool], ground: float, feet_from: dict[str, np.ndarray] | None = None,
+               root_path: np.ndarray | None = None, floors: dict[str, float] | None = None,
+               place_xy: dict[str, np.ndarray] | None = None
+               ) -> tuple[np.ndarray | None, PoseChannels, list[str]]:
+    """The origination pose with both feet on the ground (Section III-B).
+
+    Each foot takes the pose ``feet_from[side]`` (that foot's world matrices (B, 4, 4) on the frame
+    :func:`foot_sources` picks; default: ``world_ahead`` for a free foot, ``world`` for a planted one):
+    the sole lies as the mocap plants it.  A foot whose lowest contact point is more than
+    :data:`FLOOR_TOL_M` above its floor (``floors[side]``, where the mocap's foot rests,
+    :func:`.contact.foot_floors`; without them a free foot's is ``ground`` and a planted foot stays) is
+    lowered onto it, and a free foot more than that under it is raised onto it; a planted foot is never
+    raised.  ``place_xy[side]`` (2,) moves that
+    foot's ankle there horizontally (the foot keeps its source frame's orientation).
+    If a foot was free, the root moves as the mocap moves over the look-ahead (to ``world_ahead``), or on
+    along the mocap's root path ``root_path`` (K, 3) (its pelvis from the look-ahead frame to the free
+    foot's frame) to the first place both legs reach their feet without lifting them
+    (:data:`ROOT_REACH`; the body is lowered for the rest); the legs are re-solved with IK.  Returns
+    (new world matrices or None if unchanged, channels, notes).
+    """
+    skel = model.skeleton
+    feet_from = dict(feet_from or {})
+    floors_given = floors is not None
+    floors = {s: float(ground) for s in SIDES} | dict(floors or {})
+    for s in SIDES:
+        feet_from.setdefault(s, world if planted[s] else world_ahead)
+    tol = FLOOR_TOL_M / model.metres_per_unit
+    lift = {}
+    for s in SIDES:
+        off = floors[s] - float(model.foot_points(np.asarray(feet_from[s])[None])[s][0, :, 2].min())
+        lowers = not planted[s] or floors_given      # a planted foot only onto a floor of its own
+        lift[s] = off if ((off < -tol and lowers) or (off > tol and not planted[s])) else 0.0
+    moved = [s for s in SIDES if not planted[s] or lift[s] != 0.0]
+    if not moved:
         return None, channels, []
     rig = point_rig(model, world)
-    ahead = point_rig(model, world_ahead)
-    pel = rig.role_point("pelvis")
-    offset = (ahead.positions[pel] - rig.positions[pel])[None]
+    src_pts = {s: (rig if feet_from[s] is world else point_rig(model, feet_from[s])) for s in SIDES}
     targets = {}
-    notes = []
-    fidx = foot_point_indices(rig)
     for s in SIDES:
-        a = rig.role_point(f"ankle_{s}")
-        if planted[s] and len(free) == 1:
-            targets[s] = rig.positions[a][None]
-            continue
-        tgt = ahead.positions[a].copy()
-        lowest = ahead.positions[fidx[s], 2].min() if len(fidx[s]) else tgt[2]
-        tgt[2] -= lowest - ground
-        targets[s] = tgt[None]
-        side = "left" if s == "l" else "right"
-        notes.append(f"the {side} foot was in the air at the impact: it is put down where the motion is "
-                     "a moment later, so the character stands on both feet")
-    state = rig.evaluate(1, Moves(pelvis_offset=offset, ankle_targets=targets, fix_feet=True))
+        a = src_pts[s].role_point(f"ankle_{s}")
+        targets[s] = src_pts[s].positions[a] + np.array([0.0, 0.0, lift[s]])
+        if place_xy and s in place_xy:
+            targets[s][:2] = place_xy[s]
+    offset = np.zeros(3)
+    if not all(planted.values()):
+        pel = rig.role_point("pelvis")
+        path = (point_rig(model, world_ahead).positions[pel][None] if root_path is None
+                else np.asarray(root_path, float))
+        hips = {s: rig.positions[rig.role_point(f"hip_{s}")] for s in SIDES}
+        reach = {s: float(sum(rig.leg_lengths[s])) for s in SIDES}
+        offset = _root_offset(hips, targets, reach, path - rig.positions[pel][None])
+    state = rig.evaluate(1, Moves(pelvis_offset=offset[None], ankle_targets={s: t[None] for s, t in
+                                                                              targets.items()},
+                                  fix_feet=True, keep_reach=True))
     ch = rig.to_channels(state, channels)
-    return world_matrices(model.skeleton, ch)[0], ch, notes
+    # Each moved foot's bones take their source frame's orientations, on the new ankle (armature space).
+    obj_inv = np.linalg.inv(np.asarray(skel.object_matrix, float))
+    new_world = world_matrices(skel, ch)[0]
+    mats = obj_inv[None] @ new_world
+    bones = []
+    for s in moved:
+        ankle = skel.index(model.role_map[f"ankle_{s}"][0])
+        sub = _subtree(skel, ankle)
+        shift = np.eye(4)
+        shift[:3, 3] = new_world[ankle, :3, 3] - feet_from[s][ankle, :3, 3]
+        mats[sub] = obj_inv[None] @ (shift[None] @ feet_from[s][sub])
+        bones.append(sub)
+    sub_all = np.concatenate(bones)
+    foot_ch = channels_from_pose_matrices(skel, mats[None], ch.frames, bones=sub_all)
+    for a in ("location", "rotation", "scale"):
+        getattr(ch, a)[:, sub_all] = getattr(foot_ch, a)[:, sub_all]
+    notes = [f"put the {_side_name(s)} foot down flat at its landing ground position" for s in SIDES
+             if not planted[s]]
+    notes += [f"lowered the {_side_name(s)} foot onto the floor" for s in SIDES if planted[s] and lift[s]]
+    return world_matrices(skel, ch)[0], ch, notes
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -476,11 +634,16 @@ class AnticipationPoses:
     planted_at_impact: dict[str, bool]
     notes: list[str]
     lookahead: int                    # frames
+    #: side -> index into the clip's frames whose foot pose that foot has in the origination and the
+    #: sustained pose (:func:`foot_sources`: the impact frame for a planted foot, the look-ahead frame or
+    #: the landing after it for a free one); the mocap's foot stands there from that frame on.
+    feet_from: dict[str, int] = field(default_factory=dict)
 
     def report(self, model: RigModel) -> dict:
         out = self.sustained.report(model.metres_per_unit)
         out.update({"planted_at_impact": self.planted_at_impact, "notes": self.notes,
-                    "lookahead_frames": self.lookahead})
+                    "lookahead_frames": self.lookahead,
+                    "feet_from_index": {s: int(j) for s, j in self.feet_from.items()}})
         return out
 
 
@@ -490,10 +653,51 @@ def frame_channels(pose: PoseChannels, i: int) -> PoseChannels:
                         pose.rotation[i:i + 1].copy(), pose.scale[i:i + 1].copy())
 
 
+def _low_enough(model: RigModel, world: np.ndarray, src: dict[str, int], planted: dict[str, np.ndarray],
+                planted_fi: dict[str, bool], ahead: int, ground: float, fps: float) -> None:
+    """A free foot the mocap has low at the look-ahead (within the planted-foot height of its floor,
+    :data:`.contact.HEIGHT_TOL_M`) is put down there, not where it lands later (Section III-B: its
+    look-ahead position projected onto the ground); ``src`` is updated in place."""
+    free = [s for s in SIDES if not planted_fi[s] and src[s] != ahead]
+    if not free:
+        return
+    pts = model.foot_points(world[ahead][None])
+    floors = foot_floors(foot_points(world, model.skeleton, model.feet), planted, ground,
+                         {s: ahead for s in SIDES}, fps)
+    for s in free:
+        if (pts[s][0, :, 2].min() - floors[s]) * model.metres_per_unit <= HEIGHT_TOL_M:
+            src[s] = ahead
+
+
+#: A free foot is put where the mocap lands it only if that is within this many leg lengths
+#: (horizontally) of the other foot: a longer stance is no posture to stand in (a run's flight, a
+#: missed landing); it is then put down at its look-ahead position (Section III-B's own rule).
+STRIDE_MAX_LEGS: float = 1.0
+
+
+def _stride_fallback(model: RigModel, world: np.ndarray, src: dict[str, int], planted: dict[str, bool],
+                     ahead: int, notes: list[str]) -> dict[str, np.ndarray]:
+    """Side -> the ankle's (X, Y) (2,) for a free foot whose landing (``src``) is further than
+    :data:`STRIDE_MAX_LEGS` from the other foot: its look-ahead ground position (Section III-B), the
+    sole as the mocap lands it."""
+    out = {}
+    for s in SIDES:
+        o = "r" if s == "l" else "l"
+        if planted[s] or src[s] == ahead:
+            continue
+        here = model.points(np.stack([world[src[s]], world[src[o]], world[ahead]]))
+        leg = float(sum(point_rig(model, world[src[s]]).leg_lengths[s]))
+        if np.linalg.norm((here[f"ankle_{s}"][0] - here[f"ankle_{o}"][1])[:2]) > STRIDE_MAX_LEGS * leg:
+            out[s] = here[f"ankle_{s}"][2][:2].copy()
+            notes.append(f"the {_side_name(s)} foot lands too far ahead: it is put down at its look-ahead "
+                         "position")
+    return out
+
+
 @single_blas_thread
 def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: float, threat: Threat,
-               planted: dict[str, np.ndarray], ground: float, startle_delay_s: float = STARTLE_S
-               ) -> AnticipationPoses:
+               planted: dict[str, np.ndarray], ground: float, startle_delay_s: float = STARTLE_S,
+               refuse: bool = False) -> AnticipationPoses:
     """The origination, startle and sustained poses of ``threat`` on a clip (Sections III-B to IV).
 
     Args:
@@ -506,6 +710,9 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
         startle_delay_s: when the startle peaks after recognition (Section V-B: 130-180 ms); the startle
             pose is built on the mocap frame it is keyed on (Section III-D's "short lookahead" from
             recognition).
+        refuse: raise :class:`AnticipationError` for an impact frame whose feet cannot be brought down
+            (:func:`foot_sources`); otherwise such a foot is put down at its look-ahead position and
+            the message is in the result's notes.
     """
     frames = np.asarray(pose.frames, float)
     fi = int(np.argmin(np.abs(frames - threat.impact_frame)))
@@ -513,8 +720,18 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
     ahead = min(fi + la, len(frames) - 1)
     planted_fi = {s: bool(planted[s][fi]) for s in SIDES}
     notes: list[str] = []
+    src = foot_sources(planted, fi, ahead, fps, frames, strict=refuse, notes=notes)
+    src = {s: j if j == fi or not planted[s][j] else flattest_frame(model, world, planted[s], j, s, fps)
+           for s, j in src.items()}
+    _low_enough(model, world, src, planted, planted_fi, ahead, ground, fps)
+    place = _stride_fallback(model, world, src, planted_fi, ahead, notes)
     ch = frame_channels(pose, fi)
-    new_world, ch, plant_notes = plant_feet(model, world[fi], world[ahead], ch, planted_fi, ground)
+    # The root moves as the mocap's does over the look-ahead, or on until the legs reach the feet.
+    root_to = max([j for s, j in src.items() if not planted_fi[s] and s not in place] + [ahead])
+    path = model.points(world[ahead:root_to + 1])["pelvis"]
+    floors = foot_floors(foot_points(world, model.skeleton, model.feet), planted, ground, src, fps)
+    new_world, ch, plant_notes = plant_feet(model, world[fi], world[ahead], ch, planted_fi, ground,
+                                            {s: world[j] for s, j in src.items()}, path, floors, place)
     notes += plant_notes
     w_orig = world[fi] if new_world is None else new_world
     com_ahead = model.com(world[ahead][None])[0]
@@ -530,4 +747,5 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
         si = int(np.argmin(np.abs(frames - key)))
         startle = startle_pose(model, world[si], frame_channels(pose, si), threat)
     return AnticipationPoses(impact_index=fi, origination=ch, sustained=sustained, startle=startle,
-                             startle_index=si, planted_at_impact=planted_fi, notes=notes, lookahead=la)
+                             startle_index=si, planted_at_impact=planted_fi, notes=notes, lookahead=la,
+                             feet_from=src)

@@ -144,6 +144,38 @@ def ground_height(foot_pts: dict[str, np.ndarray], fps: float | None = None,
     return float(np.median(z)) if len(z) else fallback
 
 
+#: The floor under a foot on a frame is where the mocap rests that foot within this time (s) of it.
+FLOOR_WINDOW_S: float = 0.5
+#: ... over at least this many planted frames (the nearest ones when the window has fewer).
+FLOOR_MIN_FRAMES: int = 5
+
+
+def foot_floors(foot_pts: dict[str, np.ndarray], planted: dict[str, np.ndarray], ground: float,
+                at: dict[str, int], fps: float) -> dict[str, float]:
+    """Side -> the floor under each foot on frame ``at[side]`` (world Z, Blender units; Section III-B):
+    where the mocap rests that foot then, the median of its lowest contact point over its planted frames
+    within :data:`FLOOR_WINDOW_S` (or the :data:`FLOOR_MIN_FRAMES` nearest); ``ground`` for a foot never
+    planted.
+
+    One floor (:func:`ground_height`) is the clip's, but a capture's floor is seldom a level plane: a
+    standing foot rests 2-4 cm higher at one end of a walk than at the other, and one mocap foot's
+    joints sit a cm above the other's.  A foot put down is put where the mocap puts that foot, as the
+    ``check`` instrument measures it.
+    """
+    out = {}
+    for s, p in foot_pts.items():
+        idx = np.flatnonzero(np.asarray(planted[s], bool)[:len(p)])
+        if len(idx) == 0:
+            out[s] = float(ground)
+            continue
+        k = int(at[s])
+        near = idx[np.abs(idx - k) <= FLOOR_WINDOW_S * fps]
+        if len(near) < FLOOR_MIN_FRAMES:
+            near = idx[np.argsort(np.abs(idx - k), kind="stable")[:FLOOR_MIN_FRAMES]]
+        out[s] = float(np.median(np.asarray(p, float)[near, :, 2].min(axis=-1)))
+    return out
+
+
 def _fill_short_runs(mask: np.ndarray, n: int) -> np.ndarray:
     """Flip runs (of either value) shorter than ``n`` frames to the value around them."""
     out = np.asarray(mask, bool).copy()

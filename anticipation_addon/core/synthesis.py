@@ -377,8 +377,18 @@ class _Step:
 
 def _step_of(planted: np.ndarray, impact: int) -> _Step | None:
     """The mocap's first step (lift-off after window index ``impact``, ``planted`` (W,) flags) if it
-    lands before the window's last frame."""
+    lands before the window's last frame (Sections III-B, V-A).
+
+    A foot the mocap has in the air at the impact was put down where the mocap lands it (Section III-B's
+    origination, :func:`.anticipation.foot_sources`): it stays there until the mocap's foot lands, and
+    its step is the mocap's next one from that landing (``imp`` is then the landing's index); None when
+    the mocap's foot does not land before the window's last frame."""
     n = len(planted)
+    if not planted[impact]:
+        land = np.flatnonzero(planted[impact + 1:])
+        if len(land) == 0 or impact + 1 + int(land[0]) >= n - 1:
+            return None
+        impact = impact + 1 + int(land[0])
     lift = np.flatnonzero(planted[impact:n - 1] & ~planted[impact + 1:n])
     if len(lift) == 0:
         return None
@@ -408,29 +418,77 @@ def _follow_steps(path: np.ndarray, moc: np.ndarray, held: np.ndarray, steps: li
     cols = [j for j, st in enumerate(steps) if st is not None]
     if not cols:
         return path
-    imp = steps[cols[0]].imp
-    if any(steps[j].imp != imp for j in cols):          # (one impact frame for every foot)
-        raise ValueError("the feet's steps start from different impact frames")
+    imp = np.array([steps[j].imp for j in cols])      # each foot's reference: the impact, or its landing
     n = len(path)
     pre = np.arange(n)[:, None] <= np.array([steps[j].a0 for j in cols])      # (W, C)
     rho = np.stack([steps[j].rho for j in cols], axis=1)
     e = np.stack([steps[j].e for j in cols], axis=1)
     moc, held = moc[:, cols], held[cols]
+    at_imp = moc[imp, np.arange(len(cols))]                              # (C, ...)
     if rotations:
-        moved = quaternion_multiply(moc, quat_conj(moc[imp]))           # the mocap foot's turn since imp
+        moved = quaternion_multiply(moc, quat_conj(at_imp))             # the mocap foot's turn since imp
         ident = np.array([1.0, 0.0, 0.0, 0.0])                          # (slerp broadcasts)
         early = quaternion_multiply(slerp(ident, moved, rho), held)
-        off = quaternion_multiply(quat_conj(moc[imp]), held)
+        off = quaternion_multiply(quat_conj(at_imp), held)
         late = quaternion_multiply(moc, slerp(off, ident, e))
     else:
-        early = held + rho[..., None] * (moc - moc[imp])
-        late = moc + (1.0 - e)[..., None] * (held - moc[imp])
+        early = held + rho[..., None] * (moc - at_imp)
+        late = moc + (1.0 - e)[..., None] * (held - at_imp)
     hold = np.where(pre[..., None], early, late)
     out = path.copy()
     h, mo, wr = hold[hold_from:], moc[hold_from:], w_ret[hold_from:, None]
     out[hold_from:, cols] = (slerp(h, mo, np.broadcast_to(wr, h.shape[:-1])) if rotations
                              else h + wr[..., None] * (mo - h))
     return out
+
+
+def _pin_planted(track: np.ndarray, moc: np.ndarray, planted: np.ndarray, anchor: int, fade: np.ndarray,
+                 rotations: bool = False) -> np.ndarray:
+    """Feet's tracks (W, C, 3) points, or (W, C, 4) orientations with ``rotations``, that do not slide
+    while the mocap's foot is planted, from the impact on (Section III-B: a planted foot stays planted;
+    V-A): over each of the mocap's planted runs (``planted`` (W, C)) from the ``anchor`` frame (the
+    impact's: the sustained key's pose is held exactly up to it) the track's offset from the mocap
+    ``moc`` (horizontal; for orientations the turn by which the mocap's is right-multiplied) is held at
+    its value where the run begins, times ``fade`` (W,) (1, falling to 0 over the return, which ends on
+    the mocap).  The foot then moves with the mocap's planted foot (a heel strike rolling onto the sole,
+    a creeping stance foot), where the plain blend holds it still.  Between runs (the mocap's foot in
+    the air) the change of the offset is eased in over the flight (and faded likewise), so the foot
+    lands with its next run's offset.  Before the anchor, and vertically, the track stands."""
+    track = np.asarray(track, float)
+    if rotations:
+        d = quaternion_multiply(quat_conj(moc), track)
+        ident = np.array([1.0, 0.0, 0.0, 0.0])
+    else:
+        d = track - moc
+    out = d.copy()
+    n = len(d)
+    for c in range(d.shape[1]):
+        mask = np.asarray(planted[:, c], bool).copy()
+        mask[:anchor] = False
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+        runs = list(zip(edges[0::2], edges[1::2], strict=True))
+        for a, b in runs:
+            if rotations:
+                out[a:b, c] = slerp(ident, d[a, c], np.broadcast_to(fade[a:b], (b - a,)))
+            else:
+                out[a:b, c, :2] = d[a, c, :2] * fade[a:b, None]
+        # The flights between runs: the corrections at either end eased across.
+        bounds = [anchor] + [x for r in runs for x in r] + [n]
+        for p, q in zip(bounds[0::2], bounds[1::2], strict=True):
+            if q <= p:
+                continue
+            sgl, f = ease((np.arange(p, q) - p + 1) / (q - p + 1)), fade[p:q]
+            if rotations:
+                before = quaternion_multiply(out[p - 1, c], quat_conj(d[p - 1, c])) if p > anchor else ident
+                after = quaternion_multiply(out[q, c], quat_conj(d[q, c])) if q < n else ident
+                corr = slerp(ident, slerp(before, after, sgl), f)
+                out[p:q, c] = quaternion_multiply(corr, d[p:q, c])
+            else:
+                before = out[p - 1, c, :2] - d[p - 1, c, :2] if p > anchor else np.zeros(2)
+                after = out[q, c, :2] - d[q, c, :2] if q < n else np.zeros(2)
+                corr = (1.0 - sgl[:, None]) * before + sgl[:, None] * after
+                out[p:q, c, :2] = d[p:q, c, :2] + f[:, None] * corr
+    return quaternion_multiply(moc, out) if rotations else moc + out
 
 
 def _stance_weight(planted: np.ndarray, impact: int, ramp: int) -> np.ndarray:
@@ -894,6 +952,8 @@ class _Window:
     stance: dict[str, np.ndarray]   # side -> (W,) how much the foot roots the body
     at_keys: tuple                  # :func:`_bracket` of the warped time on the posed keys' frames
     at_toward: tuple                # ... and on the frames toward the keys
+    impact: int = 0                 # window index of the impact frame
+    flags: dict[str, np.ndarray] | None = None  # side -> (W,) the mocap's planted flags
 
     @property
     def k(self) -> int:
@@ -946,7 +1006,8 @@ def _window(frames_all: np.ndarray, t: Timing, has_startle: bool, planted: dict[
     at_keys = np.array([wi[key_index[n]] for n in names])            # ... on each key's frame
     toward = np.flatnonzero(np.isin(kinds, ("to_startle", "to_sustained")))  # where it shows warped time
     return _Window(frames, sel, first, key_frames, startle_frame, names, segs, seg_idx, w, kinds, ends_of,
-                   key_index, w_ret, steps, stance, _bracket(at_keys, k), _bracket(wi[toward], k))
+                   key_index, w_ret, steps, stance, _bracket(at_keys, k), _bracket(wi[toward], k), k_impact,
+                   flags)
 
 
 @dataclass
@@ -997,6 +1058,10 @@ def _blend_pose(model: RigModel, clip: PoseChannels, win: _Window, win_world: np
     foot_steps = [win.steps[s] for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []]
     q_f = _follow_steps(q_f, moc_f, keys_f["sus"], foot_steps + [win.steps[s] for s in SIDES], win.w_ret,
                         win.key_index["sus"], True)
+    sides = [s for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []] + list(SIDES)
+    fade = np.where(win.frames > win.frames[-1] - 1e-9, 0.0, 1.0 - win.w_ret)
+    q_f = _pin_planted(q_f, moc_f, np.stack([win.flags[s] for s in sides], axis=1), win.impact,
+                       fade, rotations=True)
     rot[:, toes] = q_f[:, :len(toes)]
     blended = PoseChannels(win.frames.copy(), loc, _unit_quaternions(rot), np.array(clip.scale[sel]))
     bworld = world_matrices(skel, blended)
@@ -1090,6 +1155,9 @@ def _paths(rig: PointRig, win: _Window, pts: _Points, support: str) -> _Paths:
                      win.key_index)
     pa = _follow_steps(pa, moc_a, key_pts["sus"][a_pts], [win.steps[s] for s in SIDES], win.w_ret,
                        win.key_index["sus"])
+    fade = np.where(pts.after, 0.0, 1.0 - win.w_ret)
+    pa = _pin_planted(pa, moc_a, np.stack([win.flags[s] for s in SIDES], axis=1), win.impact,
+                      fade)
     # Root at the support foot: translate the body so its support ankle follows its blended path (the
     # body's path, not a stepping foot's); while the mocap has that foot in the air after the impact the
     # root passes (eased) to the other foot.
