@@ -36,10 +36,20 @@ AT_MOST = {
     "pelvis_speed": 24,             # was 26
     "seam_recognize_angular": 3,    # was 4
     "seam_sustain_position": 7,     # was 9
-    "seam_sustain_angular": 4,      # was 4
+    "seam_sustain_angular": 3,      # was 4
     "seam_return_position": 2,      # was 6
     "return_monotonic": 4,          # was 12
     "return_foot_speed": 7,         # was 7
+    # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor and toe tips;
+    # "was": the key poses and feet before the III-B origination and the planted feet's pinning.
+    "foot_height_sustain": 12,      # was 19
+    "foot_height_impact": 11,       # was 18
+    "planted_lift": 7,              # was 10
+    "planted_slide": 8,             # was 20
+    "balance_sustain_de_leva": 4,   # was 4
+    "balance_impact_de_leva": 3,    # was 3
+    "balance_sustain_dempster": 4,  # was 4
+    "balance_impact_dempster": 2,   # was 3
 }
 
 

@@ -673,13 +673,18 @@ def _low_enough(model: RigModel, world: np.ndarray, src: dict[str, int], planted
 #: (horizontally) of the other foot: a longer stance is no posture to stand in (a run's flight, a
 #: missed landing); it is then put down at its look-ahead position (Section III-B's own rule).
 STRIDE_MAX_LEGS: float = 1.0
+#: ... and only if the mocap lands it within this time (s) of the look-ahead ("a moment later": a walk's
+#: swing lands within 0.2 s of its middle); a foot that takes longer (a stance shuffle, a slow sneaking
+#: step) would carry the body too far from the capture for the key: it is put down at its look-ahead
+#: position too.
+LANDING_SOON_S: float = 0.25
 
 
 def _stride_fallback(model: RigModel, world: np.ndarray, src: dict[str, int], planted: dict[str, bool],
-                     ahead: int, notes: list[str]) -> dict[str, np.ndarray]:
+                     ahead: int, fps: float, notes: list[str]) -> dict[str, np.ndarray]:
     """Side -> the ankle's (X, Y) (2,) for a free foot whose landing (``src``) is further than
-    :data:`STRIDE_MAX_LEGS` from the other foot: its look-ahead ground position (Section III-B), the
-    sole as the mocap lands it."""
+    :data:`STRIDE_MAX_LEGS` from the other foot or later than :data:`LANDING_SOON_S` after the look-ahead:
+    its look-ahead ground position (Section III-B), the sole as the mocap lands it."""
     out = {}
     for s in SIDES:
         o = "r" if s == "l" else "l"
@@ -687,10 +692,12 @@ def _stride_fallback(model: RigModel, world: np.ndarray, src: dict[str, int], pl
             continue
         here = model.points(np.stack([world[src[s]], world[src[o]], world[ahead]]))
         leg = float(sum(point_rig(model, world[src[s]]).leg_lengths[s]))
-        if np.linalg.norm((here[f"ankle_{s}"][0] - here[f"ankle_{o}"][1])[:2]) > STRIDE_MAX_LEGS * leg:
+        far = np.linalg.norm((here[f"ankle_{s}"][0] - here[f"ankle_{o}"][1])[:2]) > STRIDE_MAX_LEGS * leg
+        late = src[s] - ahead > LANDING_SOON_S * fps
+        if far or late:
             out[s] = here[f"ankle_{s}"][2][:2].copy()
-            notes.append(f"the {_side_name(s)} foot lands too far ahead: it is put down at its look-ahead "
-                         "position")
+            notes.append(f"the {_side_name(s)} foot lands {'too far ahead' if far else 'too late'}: it is "
+                         "put down at its look-ahead position")
     return out
 
 
@@ -724,7 +731,7 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
     src = {s: j if j == fi or not planted[s][j] else flattest_frame(model, world, planted[s], j, s, fps)
            for s, j in src.items()}
     _low_enough(model, world, src, planted, planted_fi, ahead, ground, fps)
-    place = _stride_fallback(model, world, src, planted_fi, ahead, notes)
+    place = _stride_fallback(model, world, src, planted_fi, ahead, fps, notes)
     ch = frame_channels(pose, fi)
     # The root moves as the mocap's does over the look-ahead, or on until the legs reach the feet.
     root_to = max([j for s, j in src.items() if not planted_fi[s] and s not in place] + [ahead])
