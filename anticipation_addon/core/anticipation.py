@@ -683,8 +683,10 @@ LANDING_SOON_S: float = 0.25
 def _stride_fallback(model: RigModel, world: np.ndarray, src: dict[str, int], planted: dict[str, bool],
                      ahead: int, fps: float, notes: list[str]) -> dict[str, np.ndarray]:
     """Side -> the ankle's (X, Y) (2,) for a free foot whose landing (``src``) is further than
-    :data:`STRIDE_MAX_LEGS` from the other foot or later than :data:`LANDING_SOON_S` after the look-ahead:
-    its look-ahead ground position (Section III-B), the sole as the mocap lands it."""
+    :data:`STRIDE_MAX_LEGS` from the other foot, or later than :data:`LANDING_SOON_S` after the look-ahead
+    where the leg reaches the floor under the look-ahead ankle (:data:`ROOT_REACH`: not a kick's extended
+    leg, which waits for its landing): its look-ahead ground position (Section III-B), the sole as the
+    mocap lands it."""
     out = {}
     for s in SIDES:
         o = "r" if s == "l" else "l"
@@ -693,7 +695,10 @@ def _stride_fallback(model: RigModel, world: np.ndarray, src: dict[str, int], pl
         here = model.points(np.stack([world[src[s]], world[src[o]], world[ahead]]))
         leg = float(sum(point_rig(model, world[src[s]]).leg_lengths[s]))
         far = np.linalg.norm((here[f"ankle_{s}"][0] - here[f"ankle_{o}"][1])[:2]) > STRIDE_MAX_LEGS * leg
-        late = src[s] - ahead > LANDING_SOON_S * fps
+        # Late, and the leg reaches the floor under the look-ahead ankle (not a kick's extended leg).
+        put = np.concatenate([here[f"ankle_{s}"][2][:2], here[f"ankle_{s}"][0][2:]])
+        reach = np.linalg.norm(here[f"hip_{s}"][2] - put) <= ROOT_REACH * leg
+        late = src[s] - ahead > LANDING_SOON_S * fps and reach
         if far or late:
             out[s] = here[f"ankle_{s}"][2][:2].copy()
             notes.append(f"the {_side_name(s)} foot lands {'too far ahead' if far else 'too late'}: it is "
