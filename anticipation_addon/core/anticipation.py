@@ -4,7 +4,9 @@ This module strings the paper's Sections together for one threat and one clip:
 
 1. origination pose (Section III-B): the mocap pose at the impact frame, with both feet planted: if
    only one foot is planted there, the root and the free foot move as the mocap does over a short
-   look-ahead (10 frames at 120 Hz) and the free foot is put down on the ground with leg IK;
+   look-ahead (10 frames at 120 Hz) and the free foot is put down on the ground with leg IK (where the
+   mocap plants it next if its foot is still high then, :func:`foot_sources`); a foot more than 5 mm
+   off its floor is put on it;
 2. the rules in the paper's order (Section III-C, Table I): Lean Away, Turn Away, Recoil, Block;
 3. balance (Section IV): BFGS (L-BFGS-B) over the pelvis position and the seven control terms toward
    ``COM_des`` = a look-ahead frame's COM plus the brace offset toward the threat;
