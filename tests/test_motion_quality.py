@@ -24,17 +24,16 @@ from conftest import CLIPS, MOCAP_DIR, ROOT, ensure_registered  # noqa: E402
 PER_CLIP = 4
 
 #: Bounds that hold on every bake of the sample (issue 11's, as the instrument states them): the
-#: position seams at the recognition and at the startle key, the startle's and the return's angular
-#: seams, and the first body part along the ball's path.
-HOLD_EVERYWHERE = ("seam_recognize_position", "seam_startle_position", "seam_startle_angular",
-                   "seam_return_angular", "first_contact")
+#: seams at the recognition and at the startle key, the return's angular seam, and the first body part
+#: along the ball's path.
+HOLD_EVERYWHERE = ("seam_recognize_position", "seam_recognize_angular", "seam_startle_position",
+                   "seam_startle_angular", "seam_return_angular", "first_contact")
 #: Bounds not yet met on every bake (issue 11 is open for them): at most this many of the sample's 28
 #: bakes may violate each.  In the comments, the same sample measured on the synthesis before issue
 #: 11's seam, balance-shift and return fixes.
 AT_MOST = {
-    "bone_speed": 15,               # was 24 (14 on Blender 5.0, 15 on 4.2: one bake at the bound)
+    "bone_speed": 10,               # was 24, then 15 (before the hands' blended-arm way, V-A-1)
     "pelvis_speed": 24,             # was 26
-    "seam_recognize_angular": 3,    # was 4
     "seam_sustain_position": 7,     # was 9
     "seam_sustain_angular": 3,      # was 4
     "seam_return_position": 2,      # was 6
