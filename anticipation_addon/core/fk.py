@@ -504,7 +504,7 @@ def _sub_skeleton(skel: Skeleton, bones: tuple[int, ...]) -> Skeleton:
 
 
 #: :class:`ClipWorld` chains a clip in chunks of this many frames (aligned to the clip's first frame).
-CLIP_CHUNK: int = 64
+CLIP_CHUNK: int = 32
 
 
 class ClipWorld:
