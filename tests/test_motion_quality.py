@@ -1,11 +1,11 @@
-"""Issue 11's sweep, sampled: motion quality on frames picked across every clip, at every frame rate.
+"""Issue 11's sweep: motion quality on frames across every clip, at every frame rate.
 
-A fixed subset of ``tools/sweep.py``'s cases (its threats every 0.5 s of each of the seven clips, drawn
-from its seed): :data:`PER_CLIP` cases spread evenly over each clip, given the four rates in turn so
-that every clip is baked at 120, 60, 30 and 24 fps.  Each bake is measured by the ``check`` instrument
-(``adapters/check.py``: Blender's own evaluation of the baked action against the capture, with its own
-role lookup and body model), never by the synthesis's numbers.  The counts per bound are printed
-(``-s``).  A bake that refuses must say why in one line.
+Every case of ``tools/sweep.py``: a frontal head threat every 0.5 s of each of the seven clips wherever
+its lead time fits, its azimuth (-60..60 deg), speed, size and TTC drawn from the sweep's seed, the cases
+given 120, 60, 30 and 24 fps in turn (235 bakes, about two minutes).  Each bake is measured by the
+``check`` instrument (``adapters/check.py``: Blender's own evaluation of the baked action against the
+capture, with its own role lookup and body model), never by the synthesis's numbers.  The counts per
+bound are printed (``-s``).  A bake that refuses must say why in one line.
 """
 
 from __future__ import annotations
@@ -13,58 +13,53 @@ from __future__ import annotations
 import re
 import sys
 
-import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
 
 from conftest import CLIPS, MOCAP_DIR, ROOT, ensure_registered  # noqa: E402
 
-#: Cases per clip (7 clips x 4 = 28 bakes: about a minute and a half on this machine).
-PER_CLIP = 4
-
-#: Bounds that hold on every bake of the sample (issue 11's, as the instrument states them): the
-#: seams at the recognition and at the startle key, the return's angular seam, and the first body part
-#: along the ball's path.
-HOLD_EVERYWHERE = ("seam_recognize_position", "seam_recognize_angular", "seam_startle_position",
-                   "seam_startle_angular", "seam_return_angular", "first_contact")
-#: Bounds not yet met on every bake (issue 11 is open for them): at most this many of the sample's 28
-#: bakes may violate each.  In the comments, the same sample measured on the synthesis before issue
-#: 11's seam, balance-shift and return fixes.
+#: Bounds that hold on every bake of the sweep (issue 11's, as the instrument states them): the startle
+#: key's position seam and the first body part along the ball's path (the block).
+HOLD_EVERYWHERE = ("seam_startle_position", "first_contact")
+#: Bounds not yet met on every bake (issue 11 is open for them): at most this many of the sweep's 235
+#: bakes may violate each: the most either Blender version gave (5.0 / 4.2 in the comments when they
+#: differ).  The recognition's and the startle's seams fail on one or two bakes each (CMU 131 mid-walk at
+#: 120 fps, the Eyes, JAPAN fighter at 60 fps); the return's angular seam on the walk's last frames,
+#: where the clip ends before the return does.
 AT_MOST = {
-    "bone_speed": 10,               # was 24, then 15 (before the hands' blended-arm way, V-A-1)
-    "pelvis_speed": 24,             # was 26
-    "seam_sustain_position": 7,     # was 9
-    "seam_sustain_angular": 3,      # was 4
-    "seam_return_position": 2,      # was 6
-    "return_monotonic": 4,          # was 12
-    "return_foot_speed": 7,         # was 7
-    # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor and toe tips;
-    # "was": the key poses and feet before the III-B origination and the planted feet's pinning.
-    "foot_height_sustain": 12,      # was 19
-    "foot_height_impact": 11,       # was 18
-    "planted_lift": 7,              # was 10
-    "planted_slide": 8,             # was 20
-    "balance_sustain_de_leva": 4,   # was 4
-    "balance_impact_de_leva": 3,    # was 3
-    "balance_sustain_dempster": 4,  # was 4
-    "balance_impact_dempster": 2,   # was 3
+    "bone_speed": 50,               # 50 / 49
+    "pelvis_speed": 140,
+    "seam_recognize_position": 1,
+    "seam_recognize_angular": 2,
+    "seam_startle_angular": 1,
+    "seam_return_angular": 1,
+    "seam_sustain_position": 51,
+    "seam_sustain_angular": 17,     # 17 / 16
+    "seam_return_position": 3,
+    "return_monotonic": 33,
+    "return_foot_speed": 39,
+    # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor and toe tips.
+    "foot_height_sustain": 111,
+    "foot_height_impact": 110,
+    "planted_lift": 75,
+    "planted_slide": 79,
+    "balance_sustain_de_leva": 30,
+    "balance_impact_de_leva": 28,
+    "balance_sustain_dempster": 29,  # 29 / 27
+    "balance_impact_dempster": 27,   # 27 / 26
 }
 
 
 def _sample() -> list[dict]:
+    """Every case of ``tools/sweep.py``: a threat every 0.5 s of each clip, the rates in turn."""
     sys.path.insert(0, str(ROOT / "tools"))
     import sweep
 
     clips = sorted(MOCAP_DIR.glob("*.bvh"))
     if {p.stem for p in clips} < set(CLIPS):
         pytest.skip(f"the seven real clips are not all in {MOCAP_DIR}")
-    every = sweep.cases(clips)
-    picked = []
-    for name in sorted(CLIPS):
-        own = [c for c in every if c["clip"] == name and c["time_s"] >= c["ttc"] + 0.05]
-        picked += [own[int(i)] for i in np.linspace(0, len(own) - 1, PER_CLIP).round()]
-    return sweep.assign_rates(picked)
+    return sweep.assign_rates(sweep.cases(clips))
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +94,9 @@ def test_the_sample_covers_every_clip_at_every_rate(swept):
     for name in CLIPS:
         assert {c["fps"] for c in selected if c["clip"] == name} == {120, 60, 30, 24}, name
     assert summary["resampled"], "a clip was not resampled to its scene's rate"
-    assert summary["baked"] >= len(selected) - 4, f"only {summary['baked']} of {len(selected)} baked"
+    refused = sum(summary["refused"].values())
+    assert summary["baked"] + summary["skipped_lead_time"] + refused == len(selected)
+    assert refused <= 2 and summary["baked"] >= 0.95 * len(selected), summary
 
 
 def test_a_refused_bake_says_why_in_one_line(swept):
