@@ -348,15 +348,8 @@ def stacked(rows: Sequence[np.ndarray], gap: int = 8,
     """Images of any size pasted top to bottom, left-aligned, ``gap`` pixels apart, into one (H, W, 3)."""
     if not rows:
         raise ValueError("stacked needs at least one image")
-    width = max(r.shape[1] for r in rows)
-    height = sum(r.shape[0] for r in rows) + gap * (len(rows) - 1)
-    img = np.empty((height, width, 3), dtype=np.uint8)
-    img[...] = np.asarray(background, dtype=np.uint8)[:3]
-    y = 0
-    for r in rows:
-        img[y: y + r.shape[0], : r.shape[1]] = r[..., :3]
-        y += r.shape[0] + gap
-    return img
+    # side_by_side on the transposed images: top-aligned there is left-aligned here
+    return side_by_side([np.swapaxes(r, 0, 1) for r in rows], gap, background).swapaxes(0, 1).copy()
 
 
 __all__ = ["LEAD_S", "ROLE_RADIUS_M", "TRAIL_S", "OrthoView", "body_segments", "capsules",
