@@ -147,16 +147,20 @@ def test_recognition_on_the_first_frame_is_allowed(scenes, fps):
 
 
 @pytest.mark.parametrize("fps", FPS)
-def test_the_return_is_cut_at_the_clip_end(scenes, fps):
+def test_the_window_ends_with_the_clip_when_the_return_does_not_fit(scenes, fps):
+    """A clip that ends before the return keeps the phases' times (a return squeezed into the frames
+    left would whip): the window stops at the clip's last frame, part of the way back."""
     f, first, last = scenes[fps]
     impact = last - round(0.4 * f)          # 0.4 s before the end: the hold fits, the return does not
     t = timing(impact, f, 0.5, first_frame=first, last_frame=last)
-    assert t.ret == last
+    assert t.ret == timing(impact, f, 0.5).ret and t.ret > last      # the return's pace, unclipped
     assert t.hold_end == pytest.approx(impact + HOLD_S * f)
-    assert t.window[1] == last
+    assert t.window[1] == last and t.end == last and t.as_dict()["end"] == last
     impact = last - round(0.2 * f)          # not even the hold fits
     t = timing(impact, f, 0.5, first_frame=first, last_frame=last)
-    assert t.ret == last and t.hold_end == last
+    assert t.hold_end > last and t.window[1] == last
+    t = timing(last - round(0.8 * f), f, 0.5, first_frame=first, last_frame=last)   # it fits: no end
+    assert t.end is None and "end" not in t.as_dict() and t.window[1] <= last
 
 
 @pytest.mark.parametrize(("ttc", "used"),

@@ -763,7 +763,9 @@ def _seam_and_pelvis_figures(w: _Window, om_res: np.ndarray, om_cap: np.ndarray)
     heads_cap = w.capture.points[:, :nbones] * w.mpu
     pj_res, pj_cap = _position_jumps(heads_res, fps), _position_jumps(heads_cap, fps)
     aj_res, aj_cap = _angular_jumps(om_res, w.nf), _angular_jumps(om_cap, w.nf)
-    keys = {"recognize": w.w0, "sustain": w.at("sustain"), "return": w.w1}
+    keys = {"recognize": w.w0, "sustain": w.at("sustain")}
+    if float(w.phases["return"]) <= frames[-1] + 1e-6:     # (a clip can end before the return does)
+        keys["return"] = w.w1
     if w.phases.get("startle") is not None:
         keys["startle"] = w.at("startle")
     figs: dict[str, dict] = {}

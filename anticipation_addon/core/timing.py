@@ -55,15 +55,20 @@ class Timing:
     hold_end: float
     ret: float
     fps: float
+    end: float | None = None    # the clip's last frame, when the return (or the hold) runs past it
 
     def as_dict(self) -> dict[str, float | None]:
-        return asdict(self)
+        """The phases' frames (and ``end``, only when the clip ends before the return)."""
+        return {k: v for k, v in asdict(self).items() if k != "end" or v is not None}
 
     @property
     def window(self) -> tuple[int, int]:
         """First and last whole frames the synthesis writes: recognition to the first whole frame at or after
-        the return, which is back on the mocap."""
-        return int(np.ceil(self.recognize - 1e-9)), int(np.ceil(self.ret - 1e-9))
+        the return, which is back on the mocap; or to the clip's last frame, when it ends before that."""
+        last = int(np.ceil(self.ret - 1e-9))
+        if self.end is not None:
+            last = min(last, int(np.floor(self.end + 1e-6)))
+        return int(np.ceil(self.recognize - 1e-9)), last
 
 
 def timing(impact_frame: float, fps: float, ttc: float, startle: bool = True,
@@ -73,7 +78,9 @@ def timing(impact_frame: float, fps: float, ttc: float, startle: bool = True,
     """The frames of every phase (Section V-B); TimingError when the clip is too short for them.
 
     ``first_frame``/``last_frame`` bound the clip: the recognition must not come before its start (the
-    message says how much time there is), and the return is clipped to its end.
+    message says how much time there is).  A clip that ends before the return (or the hold) does keeps
+    its phases' times: the result ends there, part of the way back, rather than squeezing the return
+    into the frames left (a blend of a few frames whips; our choice, issue 11).
     """
     if not fps > 0:
         raise TimingError(f"the frame rate must be positive, not {fps}")
@@ -95,11 +102,9 @@ def timing(impact_frame: float, fps: float, ttc: float, startle: bool = True,
         st = None  # no room for a startle before the sustained pose
     hold_end = impact_frame + hold_s * fps
     ret = hold_end + return_s * fps
-    if last_frame is not None:
-        ret = min(ret, float(last_frame))
-        hold_end = min(hold_end, ret)
+    end = float(last_frame) if last_frame is not None and ret > last_frame + 1e-6 else None
     return Timing(recognize=rec, startle=st, sustain=sustain, impact=float(impact_frame), hold_end=hold_end,
-                  ret=ret, fps=float(fps))
+                  ret=ret, fps=float(fps), end=end)
 
 
 def return_seconds(turn_deg: float, travel_m: float) -> float:
@@ -113,11 +118,12 @@ def return_seconds(turn_deg: float, travel_m: float) -> float:
 
 
 def with_return(t: Timing, return_s: float, last_frame: float | None = None) -> Timing:
-    """``t`` with a return of ``return_s`` seconds after its hold (clipped to the clip's ``last_frame``)."""
+    """``t`` with a return of ``return_s`` seconds after its hold (the window ending at the clip's
+    ``last_frame`` if the return runs past it, as :func:`timing` does)."""
     ret = t.hold_end + return_s * t.fps
-    if last_frame is not None:
-        ret = min(ret, float(last_frame))
-    return replace(t, ret=max(ret, t.hold_end))
+    last = float(last_frame) if last_frame is not None else t.end
+    end = last if last is not None and ret > last + 1e-6 else None
+    return replace(t, ret=ret, end=end)
 
 
 def ease(t: np.ndarray) -> np.ndarray:
