@@ -616,7 +616,8 @@ def plant_feet(model: RigModel, world: np.ndarray, world_ahead: np.ndarray, chan
         getattr(ch, a)[:, sub_all] = getattr(foot_ch, a)[:, sub_all]
     notes = [f"put the {_side_name(s)} foot down flat at its landing ground position" for s in SIDES
              if not planted[s]]
-    notes += [f"lowered the {_side_name(s)} foot onto the floor" for s in SIDES if planted[s] and lift[s]]
+    # (a planted foot lowered onto its floor is the III-B origination's routine, not a note: notes reach
+    # the user as warnings)
     return world_matrices(skel, ch)[0], ch, notes
 
 
