@@ -239,9 +239,9 @@ def test_pose_channels_reproduce_the_bones(walk):
     model = analyse(walk.arm, walk.scene, frames=np.array([float(walk.frame)]), action=walk.action).model
     channels = res.pose_channels(model)
     again = res.object_matrix[None, None] @ world_matrices(model.skeleton, channels)
-    # Within 0.1 mm: the bodies' matrices come from Bullet in float32, not exactly orthonormal, and the
-    # channels are exact rotations (the issue asks for baked keys within 1 mm of the simulation).
-    assert np.abs(again[..., :3, 3] - res.bone_world[..., :3, 3]).max() * res.metres_per_unit < 1e-4
+    # Within 1 mm, the issue's bound (measured 0.2 mm): the bodies' matrices come from Bullet in float32,
+    # not exactly orthonormal, and the channels are exact rotations.
+    assert np.abs(again[..., :3, 3] - res.bone_world[..., :3, 3]).max() * res.metres_per_unit < 1e-3
     assert np.abs(again[..., :3, :3] - res.bone_world[..., :3, :3]).max() < 1e-3
 
 

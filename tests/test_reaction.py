@@ -228,7 +228,8 @@ def test_search_picks_the_frame_of_least_cost(lib):
 
 def test_no_bone_jumps_at_the_release_or_at_the_end_of_the_blend(lib, hits):
     """Each bone's angle per frame (Blender's evaluation) around the release and the blend's end, against
-    the motion's own rate there: the simulation's over its last frames, the reaction clip's after it."""
+    the motion's own rate there: the simulation's over its last frames, the reaction clip's after it (and
+    the bones the simulation holds still, against issue 11's 1,000 deg/s)."""
     arm, scene, _source, actions, _keys = lib
     res, rep = hits["med"]
     names = [b.name for b in arm.pose.bones]
@@ -241,7 +242,12 @@ def test_no_bone_jumps_at_the_release_or_at_the_end_of_the_blend(lib, hits):
 
     around = steps(res.action, np.arange(r - 2, r + 4))            # steps into r-1 .. r+3
     own = steps(res.action, np.arange(rep.switch_frame, r + 1)).max(axis=0)   # the simulation's rate
-    jump = (around - own[None]).max()
+    # Bones the ragdoll carries rigidly (fingers, twist bones: still over the simulation) set off from
+    # rest into the blend: no faster than issue 11's budget floor, 1,000 deg/s.
+    still = own < 1e-6
+    fps = scene.render.fps / scene.render.fps_base
+    assert (around[:, still] * fps).max(initial=0.0) < 1000.0
+    jump = (around[:, ~still] - own[None, ~still]).max()
     clip = actions[rep.reaction["action"]]
     m = int(rep.reaction["frame"])
     k = on - r
