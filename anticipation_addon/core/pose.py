@@ -321,18 +321,36 @@ class PointRig:
                         arm_poles: dict[str, np.ndarray] | None = None,
                         ankle_targets: dict[str, np.ndarray] | None = None,
                         leg_poles: dict[str, np.ndarray] | None = None,
-                        outward: bool = True) -> Callable[..., PoseState]:
+                        outward: bool = True,
+                        wrist_ride: dict[str, np.ndarray] | None = None) -> Callable[..., PoseState]:
         """``f(pelvis_offset, track=None)``, the :meth:`evaluate` of ``k`` candidates with these chains
         (``fix_feet=True``, no joint rotations) for one pelvis offset after another, as the synthesis's
         balance moves the body (Section V-A-2): the chains' targets, poles, swivels and lengths are
-        gathered once for all of them."""
+        gathered once for all of them.  ``wrist_ride``: side -> (k,) how much of the pelvis offset a
+        wrist's target moves with (1: a hand carried by the body, 0: a target fixed in the world)."""
         base = np.broadcast_to(self.frame_positions, (k,) + self.frame_positions.shape[1:])
         chains = self._chains(k, base, wrist_targets, swivels, arm_poles, True, ankle_targets, leg_poles)
         fresh = self._fresh_chains(chains, k, outward) if len(self.frame_positions) in (1, k) else None
+        ride = None
+        if wrist_ride:
+            ride = np.concatenate([np.broadcast_to(np.asarray(wrist_ride.get(c[0][4:], 0.0), float), (k,))
+                                   if c[0].startswith("arm_") else np.zeros(k) for c in chains])
+
+        def riding(pelvis_offset: np.ndarray | None):
+            """The wrists' targets of this offset: (the fresh chains' rows, the targets by side)."""
+            if ride is None or pelvis_offset is None:
+                return None, wrist_targets
+            off = np.asarray(pelvis_offset, float).reshape(k, 3)
+            rows = None if fresh is None else fresh.targets + ride[:, None] * np.tile(off, (len(chains), 1))
+            by_side = {s: np.broadcast_to(t, (k, 3))
+                       + np.asarray(wrist_ride.get(s, 0.0), float).reshape(-1, 1) * off
+                       for s, t in (wrist_targets or {}).items()}
+            return rows, by_side
 
         def evaluate(pelvis_offset: np.ndarray | None = None, track: np.ndarray | None = None) -> PoseState:
+            rows, wrists = riding(pelvis_offset)
             if fresh is None:
-                return self.evaluate(k, Moves(pelvis_offset=pelvis_offset, wrist_targets=wrist_targets,
+                return self.evaluate(k, Moves(pelvis_offset=pelvis_offset, wrist_targets=wrists,
                                               swivels=swivels, arm_poles=arm_poles, fix_feet=True,
                                               ankle_targets=ankle_targets, outward=outward,
                                               leg_poles=leg_poles), track=track)
@@ -340,7 +358,7 @@ class PointRig:
             if pelvis_offset is not None:
                 pts += np.asarray(pelvis_offset, float).reshape(k, 1, 3)
             reached: dict[str, np.ndarray] = {}
-            deltas = fresh.solve(pts, base, reached, track)
+            deltas = fresh.solve(pts, base, reached, track, targets=rows)
             return PoseState(points=pts, deltas=deltas, reached=reached)
 
         return evaluate
@@ -711,10 +729,11 @@ class _FreshChains:
         self.no_swivel = not self.dynamic and not np.any(self.sw)
 
     def solve(self, pts: np.ndarray, base: np.ndarray, reached: dict[str, np.ndarray],
-              track: np.ndarray | None) -> np.ndarray:
-        """Solve the chains on ``pts`` (K, N, 3) in place (``base``: the points before anything moved),
-        fill ``reached``; returns the (K, P or len(track), 3, 3) deltas: the identity, a chain's upper arc,
-        or its lower arc times its upper arc."""
+              track: np.ndarray | None, targets: np.ndarray | None = None) -> np.ndarray:
+        """Solve the chains on ``pts`` (K, N, 3) in place (``base``: the points before anything moved;
+        ``targets``: the chains' rows of targets, if not the ones gathered), fill ``reached``; returns
+        the (K, P or len(track), 3, 3) deltas: the identity, a chain's upper arc, or its lower arc times
+        its upper arc."""
         k, plan, n_chains = self.k, self.plan, len(self.chains)
         r, m_old, e_old = np.ascontiguousarray(pts[:, self.ids].transpose(2, 1, 0, 3)).reshape(3, -1, 3)
         poles, sw = self.poles, self.sw
@@ -725,8 +744,9 @@ class _FreshChains:
             for i, j in enumerate(self.dynamic):
                 rows, dyn = slice(j * k, (j + 1) * k), slice(i * k, (i + 1) * k)
                 poles[rows], sw[rows] = p_dyn[dyn], s_dyn[dyn]
-        mid, end, ok = two_bone_ik_prepared(r, self.targets, self.lengths, poles,
-                                            None if self.no_swivel else sw, self.pole_floor)
+        goal = self.targets if targets is None else targets
+        mid, end, ok = two_bone_ik_prepared(r, goal, self.lengths, poles, None if self.no_swivel else sw,
+                                            self.pole_floor)
         a1 = shortest_arc(m_old - r, mid - r)
         e1 = r + np.einsum("kij,kj->ki", a1, e_old - r)
         a2 = shortest_arc(e1 - mid, end - mid)

@@ -1215,12 +1215,12 @@ def _limb_chains(rig: PointRig, win: _Window, pts: _Points, paths: _Paths, fps: 
                  np.stack([ankle_t[s] for s in SIDES], axis=1),
                  np.array([sum(rig.leg_lengths[s]) for s in SIDES]), ease(away / (EDGE_S * fps)))
     off0 = body.offset(np.zeros((k, 2)))
-    # In the hold and the return the hands are the blended arm's (:func:`_paths`): they ride the body as
-    # it is let down too, so a straight (blocking) arm is not stretched onto its reach, where the elbow
-    # would flip.
-    back = paths.arm_blend
-    wrist_t = {s: np.where(back[:, j, None], v + (off0 - paths.root_shift), v)
-               for j, (s, v) in enumerate(wrist_t.items())}
+    # Where the hands are the blended arm's (:func:`_paths`) they ride the body as the balance moves it
+    # and lets it down: a hand fixed in the world while its shoulder shifts would turn the arm (and whip
+    # it where the shift eases out at a key), and a straight (blocking) arm would be stretched onto its
+    # reach, where the elbow flips.
+    ride = paths.arm_blend.astype(float)
+    wrist_t = {s: v - ride[:, j, None] * paths.root_shift for j, (s, v) in enumerate(wrist_t.items())}
     # All four chains at once (arm l, arm r, leg l, leg r), frame by frame: (W * 4, 3) rows.
     ids = np.array([[rig.role_point(f"{j}_{s}") for j in joints]
                     for joints in chains.values() for s in SIDES])
@@ -1234,13 +1234,15 @@ def _limb_chains(rig: PointRig, win: _Window, pts: _Points, paths: _Paths, fps: 
     upper = np.array([(rig.arm_lengths if c == "arm" else rig.leg_lengths)[s][0]
                       for c in chains for s in SIDES])
     moved_root = root + np.repeat(off0, nc, axis=0)
-    tgt = np.stack([wrist_t[s] for s in SIDES] + [ankle_t[s] for s in SIDES], axis=1).reshape(-1, 3)
+    at_off0 = [wrist_t[s] + ride[:, j, None] * off0 for j, s in enumerate(SIDES)]
+    tgt = np.stack(at_off0 + [ankle_t[s] for s in SIDES], axis=1).reshape(-1, 3)
     pole = chain_pole(root, mid, end, moved_root, tgt, back.reshape(-1, 3), np.tile(upper, k)[:, None])
     pole, moved_root = pole.reshape(k, nc, 3), moved_root.reshape(k, nc, 3)
     poles = {c: {s: pole[:, i * len(SIDES) + j] for j, s in enumerate(SIDES)} for i, c in enumerate(chains)}
     no_swivel = {s: np.zeros(k) for s in SIDES}
     body.chains_at = rig.chain_evaluator(k, wrist_targets=wrist_t, swivels=no_swivel, arm_poles=poles["arm"],
-                                         ankle_targets=ankle_t, leg_poles=poles["leg"], outward=False)
+                                         ankle_targets=ankle_t, leg_poles=poles["leg"], outward=False,
+                                         wrist_ride={s: ride[:, j] for j, s in enumerate(SIDES)})
     return body
 
 
