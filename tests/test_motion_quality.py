@@ -20,25 +20,24 @@ bpy = pytest.importorskip("bpy")
 from conftest import CLIPS, MOCAP_DIR, ROOT, ensure_registered  # noqa: E402
 
 #: Bounds that hold on every bake of the sweep (issue 11's, as the instrument states them): the startle
-#: key's position seam and the first body part along the ball's path (the block).
-HOLD_EVERYWHERE = ("seam_startle_position", "first_contact")
+#: key's position seam, the return's angular seam (on the bakes whose return ends inside the clip) and
+#: the first body part along the ball's path (the block).
+HOLD_EVERYWHERE = ("seam_startle_position", "seam_return_angular", "first_contact")
 #: Bounds not yet met on every bake (issue 11 is open for them): at most this many of the sweep's 235
 #: bakes may violate each: the most either Blender version gave (5.0 / 4.2 in the comments when they
 #: differ).  The recognition's and the startle's seams fail on one or two bakes each (CMU 131 mid-walk at
-#: 120 fps, the Eyes, JAPAN fighter at 60 fps); the return's angular seam on the walk's last frames,
-#: where the clip ends before the return does.
+#: 120 fps, the Eyes, JAPAN fighter at 60 fps).
 AT_MOST = {
-    "bone_speed": 50,               # 50 / 49
-    "pelvis_speed": 140,
+    "bone_speed": 39,               # 39 / 38
+    "pelvis_speed": 139,
     "seam_recognize_position": 1,
     "seam_recognize_angular": 2,
     "seam_startle_angular": 1,
-    "seam_return_angular": 1,
     "seam_sustain_position": 51,
     "seam_sustain_angular": 17,     # 17 / 16
-    "seam_return_position": 3,
-    "return_monotonic": 33,
-    "return_foot_speed": 39,
+    "seam_return_position": 1,
+    "return_monotonic": 34,
+    "return_foot_speed": 38,
     # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor and toe tips.
     "foot_height_sustain": 111,
     "foot_height_impact": 110,
