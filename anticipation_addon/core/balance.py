@@ -129,14 +129,17 @@ def _terms(res: dict[str, np.ndarray]) -> dict[str, float]:
     return {key: float(np.sum(r[0] ** 2)) for key, r in res.items()}
 
 
-def _gauss_newton_step(x: np.ndarray, r: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+def _gauss_newton_step(x: np.ndarray, r: np.ndarray, h: np.ndarray,
+                       box: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, float, np.ndarray]:
     """One projected Gauss-Newton step from ``x`` given the weighted residuals ``r`` (1 + n, R) at ``x``
-    and at its forward steps ``h`` (n,): the new point (control terms in 0..1), the sum of squares the
-    linear model predicts there, and the Gauss-Newton Hessian ``J^T J`` (n, n).
+    and at its forward steps ``h`` (n,): the new point (inside ``box``, (lower, upper): the control terms
+    in 0..1, the pelvis within its reach), the sum of squares the linear model predicts there, and the
+    Gauss-Newton Hessian ``J^T J`` (n, n).
 
-    A control term the step pushes past a bound is held on it and the others are solved again with it
+    A coordinate the step pushes past a bound is held on it and the others are solved again with it
     held (one active-set pass), so a term at the end of its range does not drag the rest off course.
     """
+    lo, hi = box
     n = len(x)
     jac = ((r[1:n + 1] - r[:1]) / h[:, None]).T       # (R, n)
     hess = jac.T @ jac
@@ -147,17 +150,14 @@ def _gauss_newton_step(x: np.ndarray, r: np.ndarray, h: np.ndarray) -> tuple[np.
         w = np.maximum(w, 1e-6 * max(float(w.max()), 1e-12))
         return -(v / w) @ (v.T @ rhs)
 
-    new = x + solve(hess, grad)
-    new[3:] = np.clip(new[3:], 0.0, 1.0)
-    held = np.zeros(n, bool)
-    held[3:] = ((new[3:] <= 0.0) & (grad[3:] > 0.0)) | ((new[3:] >= 1.0) & (grad[3:] < 0.0))
+    new = np.clip(x + solve(hess, grad), lo, hi)
+    held = ((new <= lo) & (grad > 0.0)) | ((new >= hi) & (grad < 0.0))
     if held.any() and not held.all():
         free = ~held
         step = np.zeros(n)
         step[held] = new[held] - x[held]
         step[free] = solve(hess[np.ix_(free, free)], grad[free] + hess[np.ix_(free, held)] @ step[held])
-        new = x + step
-        new[3:] = np.clip(new[3:], 0.0, 1.0)
+        new = np.clip(x + step, lo, hi)
     model = r[0] + jac @ (new - x)
     return new, float(model @ model), hess
 
@@ -206,7 +206,8 @@ class _Start:
     steps: int
 
 
-def _gauss_newton(ev: _Evaluations, x0: np.ndarray, max_steps: int) -> _Start:
+def _gauss_newton(ev: _Evaluations, x0: np.ndarray, max_steps: int,
+                  box: tuple[np.ndarray, np.ndarray]) -> _Start:
     """Projected Gauss-Newton steps from the rule pose while each lowers Eq. (1) by at least :data:`FTOL`
     of its value (and the model predicts that much)."""
     r, h = ev.batch(x0)
@@ -214,7 +215,7 @@ def _gauss_newton(ev: _Evaluations, x0: np.ndarray, max_steps: int) -> _Start:
     steps = 0
     hess = None
     for _ in range(max_steps):
-        x_new, predicted, hess = _gauss_newton_step(best["x"], *best["r"])
+        x_new, predicted, hess = _gauss_newton_step(best["x"], *best["r"], box)
         if best["f"] - predicted <= FTOL * best["f"]:
             break                                       # the model expects less than FTOL
         r, h = ev.batch(x_new)
@@ -228,7 +229,7 @@ def _gauss_newton(ev: _Evaluations, x0: np.ndarray, max_steps: int) -> _Start:
         if gain <= FTOL * f_new:
             break
     if hess is None:
-        hess = _gauss_newton_step(best["x"], *best["r"])[2]
+        hess = _gauss_newton_step(best["x"], *best["r"], box)[2]
     return _Start(best["x"], best["r"], best["f"], hess, steps)
 
 
@@ -267,7 +268,8 @@ def _gained_nothing(stop: _StopWhenFlat, res) -> bool:
     return stop.f - float(res.fun) <= FTOL * max(abs(float(res.fun)), 1e-12)
 
 
-def _bfgs(ev: _Evaluations, start: _Start, max_iter: int) -> tuple[np.ndarray, int, object, _StopWhenFlat]:
+def _bfgs(ev: _Evaluations, start: _Start, max_iter: int,
+          box: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, int, object, _StopWhenFlat]:
     """L-BFGS-B from Gauss-Newton's point on coordinates scaled by the Hessian's diagonal; returns the
     point, the iterations in all, scipy's result and the stopping callback."""
     n = ev.n
@@ -279,7 +281,8 @@ def _bfgs(ev: _Evaluations, start: _Start, max_iter: int) -> tuple[np.ndarray, i
     # In the scaled coordinates the Hessian is about the identity, so a projected gradient g predicts a
     # gain of about |g|^2 / 2 <= n max|g|^2 / 2: below FTOL of Eq. (1) when max|g| is below this.
     gtol = float(np.sqrt(2.0 * FTOL * start.f / n))
-    bounds = [(None, None)] * 3 + [(0.0, s) for s in scale[3:]]
+    bounds = [(None if not np.isfinite(a) else a * s, None if not np.isfinite(b) else b * s)
+              for a, b, s in zip(*box, scale, strict=True)]
     x, nit = start.x, start.steps
     for _attempt in range(3):
         res = minimize(fun, y_first if x is start.x else x * scale, jac=True, method="L-BFGS-B",
@@ -302,7 +305,8 @@ def _bfgs(ev: _Evaluations, start: _Start, max_iter: int) -> tuple[np.ndarray, i
 
 
 def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndarray,
-            max_iter: int = 40, max_gauss_newton: int = 8, eps: float = 1e-5) -> BalanceResult:
+            max_iter: int = 40, max_gauss_newton: int = 8, eps: float = 1e-5,
+            pelvis_reach: float | None = None) -> BalanceResult:
     """Minimise Eq. (1) from the rule pose ``x0``: Gauss-Newton steps, then scipy's L-BFGS-B (Section IV).
 
     ``evaluate(X)`` takes (K, 10) candidates (pelvis offset in units of :data:`PELVIS_SCALE_M`
@@ -326,12 +330,21 @@ def balance(evaluate: Callable[[np.ndarray], dict[str, np.ndarray]], x0: np.ndar
 
     Gauss-Newton uses the Jacobian the gradient costs anyway, so it reaches the optimum in fewer
     evaluations of the pose model than L-BFGS-B alone, and BFGS still handles the kinks.
+
+    ``pelvis_reach`` (in :data:`PELVIS_SCALE_M` units): the pelvis's horizontal offset stays within
+    this box, a bound both searches keep as they keep the control terms' (the time before the impact
+    allows only so much travel; :func:`.anticipation.pelvis_budget_m`).
     """
     x0 = np.asarray(x0, float)
+    lo = np.concatenate([np.full(3, -np.inf), np.zeros(len(x0) - 3)])
+    hi = np.concatenate([np.full(3, np.inf), np.ones(len(x0) - 3)])
+    if pelvis_reach is not None:
+        lo[:2], hi[:2] = -pelvis_reach, pelvis_reach
+    box = (lo, hi)
     ev = _Evaluations(evaluate, x0, eps)
-    start = _gauss_newton(ev, x0, max_gauss_newton)
+    start = _gauss_newton(ev, x0, max_gauss_newton, box)
     before = ev.terms_at(x0)
-    x, nit, res, stop = _bfgs(ev, start, max_iter)
+    x, nit, res, stop = _bfgs(ev, start, max_iter, box)
     after = ev.terms_at(x)
     # When the last attempt gained nothing measurable, the kink is the optimum the search can reach.
     kink = int(getattr(res, "status", 0)) == 2 and _gained_nothing(stop, res)
