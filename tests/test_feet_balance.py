@@ -187,8 +187,10 @@ def test_planted_foot_neither_rises_nor_slides(cases):
 
 def test_the_brace_is_kept_on_single_support_frames(cases):
     """Section IV's brace survives the feet: the sustained pose's COM is shifted toward the threat from
-    the look-ahead frame's COM (by at least 5 of the brace's 10 cm, or to the support polygon's edge)."""
-    for clip, i, res, _sus in cases:
+    the look-ahead frame's COM (by at least 5 of the brace's 10 cm, or to the support polygon's edge),
+    where the threat leaves the hips the time to get there (a TTC of 1 s: issue 11's pelvis speed)."""
+    for clip, i, _res, _sus in cases:
+        res = solve(clip, make_threat(clip, int(round(clip.frames[i])), 0.0, 0.0, 0.5, 26.0, ttc=1.0))
         mpu = clip.model.metres_per_unit
         fwd = clip.model.frame(clip.world[i][None])[0][0]
         toward = fwd / np.linalg.norm(fwd[:2])          # the threat comes from straight ahead (az 0)

@@ -57,7 +57,7 @@ def test_the_baked_markers_are_the_papers_phase_times_in_seconds(addon, fps):
 
 
 def _sustained(clip_name: str, frame: float, brace: float, size: float = 0.0, speed: float = 30.0,
-               az: float = 0.0):
+               az: float = 0.0, ttc: float = 0.5):
     from test_rules import clip_data, make_threat
 
     from anticipation_addon.core import anticipation as ant
@@ -68,7 +68,7 @@ def _sustained(clip_name: str, frame: float, brace: float, size: float = 0.0, sp
     c = _CLIP[key]
     if frame < 1.0:                   # a fraction of the clip
         frame = int(c.frames[0] + frame * (len(c.frames) - 1))
-    t = make_threat(c, int(frame), az, 0.0, size, speed, brace=brace)
+    t = make_threat(c, int(frame), az, 0.0, size, speed, brace=brace, ttc=ttc)
     return c, t, ant.anticipate(c.model, c.pose, c.world, c.fps, t, c.planted, c.ground)
 
 
@@ -104,19 +104,36 @@ def test_the_neck_takes_back_sixty_percent_of_the_trunks_lean(addon, frame):
     assert kept == pytest.approx(README_GAZE_KEEP, abs=0.1), (lean, tilt)
 
 
-@pytest.mark.parametrize("az", [0.0, 60.0])
-def test_the_brace_moves_the_centre_of_mass_ten_centimetres_toward_the_threat(addon, az):
+def _brace_shift(az: float, ttc: float) -> tuple[float, dict]:
+    """(m) how far the paper's brace moves the sustained pose's COM toward the threat (the same threat
+    with and without it; de Leva's COM, not the module's), and the braced pose's report."""
     from anticipation_addon.core import body
 
-    coms = {}
+    coms, rep = {}, {}
     for brace in (0.0, PAPER_BRACE_M):
-        c, t, res = _sustained(FIGHT, 90, brace=brace, size=0.5, speed=25.0, az=az)
+        c, t, res = _sustained(FIGHT, 90, brace=brace, size=0.5, speed=25.0, az=az, ttc=ttc)
         p = _points(c, res.sustained.pose)
         coms[brace] = body.whole_body_com(p, c.model.total_mass, c.model.sex)
+        rep = res.sustained.report(c.model.metres_per_unit)
     toward = -np.array([t.direction[0], t.direction[1], 0.0])
     toward /= np.linalg.norm(toward)
-    shift_m = float((coms[PAPER_BRACE_M] - coms[0.0]) @ toward) * c.model.metres_per_unit
+    return float(np.squeeze((coms[PAPER_BRACE_M] - coms[0.0]) @ toward)) * c.model.metres_per_unit, rep
+
+
+@pytest.mark.parametrize("az", [0.0, 60.0])
+def test_the_brace_moves_the_centre_of_mass_ten_centimetres_toward_the_threat(addon, az):
+    """Where the threat leaves the time (a TTC of 1 s, the long end of the paper's range)."""
+    shift_m, _rep = _brace_shift(az, ttc=1.0)
     assert shift_m == pytest.approx(PAPER_BRACE_M, abs=0.03)
+
+
+def test_a_short_ttc_gives_a_smaller_brace_and_says_so(addon):
+    """With 0.3 s the hips cannot get the whole way within issue 11's pelvis speed: the brace gives way,
+    and the report says the budget held the pelvis."""
+    short, rep = _brace_shift(0.0, ttc=0.3)
+    long, _ = _brace_shift(0.0, ttc=1.0)
+    assert short < long - 0.02 and rep["pelvis_budget_binding"] is True
+    assert rep["pelvis_budget_m"] < 0.1
 
 
 def test_the_balance_takes_three_to_four_evaluations_of_the_pose_model(addon, monkeypatch):

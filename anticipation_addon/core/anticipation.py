@@ -46,7 +46,7 @@ from .rules import Controls
 from .skeleton import PoseChannels
 from .threads import single_blas_thread
 from .threat import Threat
-from .timing import STARTLE_S, startle_key
+from .timing import SLACK_S, STARTLE_S, startle_key
 from .vec import horizontal, unit
 
 #: Look-ahead of the paper: 10 frames at 120 Hz.
@@ -56,6 +56,12 @@ LOOKAHEAD_S: float = 10.0 / 120.0
 CONTACT_HEIGHT_M: float = 2.0 * HEIGHT_TOL_M
 #: COM_des is kept at least this far (m) inside the support polygon.
 POLYGON_MARGIN_M: float = 0.02
+#: The pelvis's speed allowance over the capture's (issue 11): this fraction of it plus this (m/s); the
+#: sustained pose's pelvis offset is sized so that the blend to it stays within ``PELVIS_BUDGET_SAFETY``
+#: of it (the synthesis's time warp and its own balance shift take the rest).
+PELVIS_EXTRA_FRACTION: float = 0.25
+PELVIS_EXTRA_M_S: float = 0.5
+PELVIS_BUDGET_SAFETY: float = 0.7
 #: A threat whose from-direction is more than 100 degrees from the facing comes "from behind" (Section VI).
 BEHIND_COS: float = float(np.cos(np.radians(100.0)))
 TORSO_ROLES: tuple[str, ...] = ("pelvis", "waist", "back", "neck", "head")
@@ -280,6 +286,8 @@ class SustainedResult:
     blocking: dict[str, bool]
     region: str
     from_behind: bool
+    #: how far (m, each horizontal axis) the balance could move the pelvis (:func:`pelvis_budget_m`)
+    pelvis_budget_m: float | None = None
     #: (rig, origination channels, rule-pose state, balanced state): what the properties below need.
     states: tuple = field(default=(), repr=False)
 
@@ -300,6 +308,9 @@ class SustainedResult:
         return {
             "controls_before": self.controls_before, "controls_after": self.controls_after,
             "pelvis_offset_m": self.pelvis_offset_m.tolist(),
+            "pelvis_budget_m": self.pelvis_budget_m,
+            "pelvis_budget_binding": bool(self.pelvis_budget_m is not None and np.abs(
+                self.pelvis_offset_m[:2]).max() >= self.pelvis_budget_m - 1e-4),
             "com_before_m": (self.com_before * metres_per_unit).tolist(),
             "com_after_m": (self.com_after * metres_per_unit).tolist(),
             "com_des_m": (self.com_des * metres_per_unit).tolist(),
@@ -333,8 +344,9 @@ class BalanceProblem:
 
 
 def balance_problem(model: RigModel, world: np.ndarray, threat: Threat, com_lookahead: np.ndarray,
-                    ground: float) -> BalanceProblem:
-    """The balance search's problem for ``threat`` on the origination pose ``world`` (Section IV)."""
+                    ground: float, brace_limit_m: float | None = None) -> BalanceProblem:
+    """The balance search's problem for ``threat`` on the origination pose ``world`` (Section IV);
+    ``brace_limit_m``: the brace no longer than this (m)."""
     mpu = model.metres_per_unit
     fr = frame_rig(model, world)
     rig = fr.rig
@@ -350,7 +362,8 @@ def balance_problem(model: RigModel, world: np.ndarray, threat: Threat, com_look
     poly = fr.polygon(ground, max_h)
     # COM_des: the look-ahead COM braced toward the threat, kept inside the support polygon.
     toward = unit(horizontal(-setup.travel))
-    des = np.asarray(com_lookahead, float) + setup.brace * toward
+    brace = setup.brace if brace_limit_m is None else min(setup.brace, brace_limit_m / mpu)
+    des = np.asarray(com_lookahead, float) + brace * toward
     des[:2] = clamp_into_polygon(des[:2], poly, POLYGON_MARGIN_M / mpu)
     first: dict = {}
 
@@ -369,7 +382,8 @@ def balance_problem(model: RigModel, world: np.ndarray, threat: Threat, com_look
 
 @single_blas_thread
 def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, threat: Threat,
-                   com_lookahead: np.ndarray, ground: float) -> SustainedResult:
+                   com_lookahead: np.ndarray, ground: float,
+                   pelvis_budget_m: float | None = None) -> SustainedResult:
     """The balanced sustained pose for ``threat`` from the origination pose (Sections III-C and IV).
 
     Args:
@@ -379,16 +393,29 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
         threat: the threat (world units for the collision point, metres and seconds otherwise).
         com_lookahead: (3,) COM of the look-ahead mocap frame (Section IV).
         ground: floor height (world units).
+        pelvis_budget_m: how far (m, each horizontal axis) the balance may move the pelvis from the
+            origination pose (:func:`pelvis_budget_m`); None: no limit.  Where the hips so held would
+            leave the COM outside the support polygon, and further out than the rule pose's, the
+            brace, which the hips carry, is cut to the budget and the search run again.
     """
-    problem = balance_problem(model, world, threat, com_lookahead, ground)
+    mpu = model.metres_per_unit
+    reach = None if pelvis_budget_m is None else pelvis_budget_m / PELVIS_SCALE_M
+
+    def solve(brace_limit_m: float | None):
+        problem = balance_problem(model, world, threat, com_lookahead, ground, brace_limit_m)
+        result = balance(problem.evaluate, problem.x0, pelvis_reach=reach)
+        state1 = problem.fast.state(result.x[None])
+        com1 = problem.frame.com(state1)[0]
+        com0 = problem.first["pose"].com[0]
+        return problem, result, state1, com0, com1
+
+    problem, result, state1, com0, com1 = solve(None)
+    if pelvis_budget_m is not None and support_margin(com1[:2], problem.polygon) < min(
+            0.0, support_margin(com0[:2], problem.polygon)):
+        problem, result, state1, com0, com1 = solve(pelvis_budget_m)
     rig, setup, fast, x0, c0 = problem.rig, problem.setup, problem.fast, problem.x0, problem.controls0
     des, poly, first = problem.com_des, problem.polygon, problem.first
-    mpu = model.metres_per_unit
-    result = balance(problem.evaluate, x0)
     active = first["pose"].active
-    com0 = first["pose"].com[0]
-    state1 = fast.state(result.x[None])
-    com1 = problem.frame.com(state1)[0]
     c1 = Controls.from_array(result.x[3:]).clipped()
     return SustainedResult(
         pose=rig.to_channels(state1, channels),
@@ -398,7 +425,7 @@ def sustained_pose(model: RigModel, world: np.ndarray, channels: PoseChannels, t
         margin_before_m=support_margin(com0[:2], poly) * mpu,
         margin_after_m=support_margin(com1[:2], poly) * mpu,   # the feet have not moved (to 1e-12)
         polygon=poly, balance=result, blocking=active, region=setup.region, from_behind=setup.from_behind,
-        states=(rig, channels, fast.state(x0[None]), state1),
+        pelvis_budget_m=pelvis_budget_m, states=(rig, channels, fast.state(x0[None]), state1),
     )
 
 
@@ -710,6 +737,33 @@ def _stride_fallback(model: RigModel, world: np.ndarray, src: dict[str, int], pl
 
 
 @single_blas_thread
+def pelvis_budget_m(model: RigModel, world: np.ndarray, frames: np.ndarray, origination: np.ndarray,
+                    start: float, sustain: float, fps: float) -> float:
+    """How far (m) the balance may move the pelvis (Section IV) so that the synthesis (Section V-A) can
+    take it there in the time the threat leaves: from scene frame ``start`` (the startle key, or the
+    recognition) to the sustained key ``sustain``, an ease (peak speed 1.5 distance / time) adds at most
+    :data:`PELVIS_EXTRA_FRACTION` of the capture's pelvis speed plus :data:`PELVIS_EXTRA_M_S` (issue
+    11's speed bound), of which the origination pose's own offset from the capture there (its
+    look-ahead, its feet put down) has taken its share.  A short TTC therefore gets a smaller shift of
+    the hips, and the rest of Eq. (1) gives way (less brace, less lean); the bake's report says when the
+    bound held the pelvis (``pelvis_budget_binding``).  Times are the phases' own (fractional frames,
+    the capture's pelvis interpolated), so every frame rate gets the same budget."""
+    mpu = model.metres_per_unit
+    seconds = max(sustain - start, 1e-3 * fps) / fps
+    lo = int(np.clip(np.searchsorted(frames, start, "right") - 1, 0, len(frames) - 1))
+    hi = int(np.clip(np.searchsorted(frames, sustain, "left"), lo, len(frames) - 1))
+    sel = np.arange(lo, hi + 1)
+    path = model.points(world[sel])["pelvis"][:, :2] * mpu
+
+    def at(f: float) -> np.ndarray:
+        return np.array([np.interp(f, frames[sel], path[:, j]) for j in range(2)])
+
+    v = float(np.linalg.norm(at(sustain) - at(start))) / seconds
+    travel = PELVIS_BUDGET_SAFETY * (PELVIS_EXTRA_FRACTION * v + PELVIS_EXTRA_M_S) * seconds / 1.5
+    own = model.points(origination[None])["pelvis"][0, :2] * mpu - at(sustain)
+    return float(max(travel - np.linalg.norm(own), 0.0))
+
+
 def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: float, threat: Threat,
                planted: dict[str, np.ndarray], ground: float, startle_delay_s: float = STARTLE_S,
                refuse: bool = False) -> AnticipationPoses:
@@ -750,17 +804,21 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
     notes += plant_notes
     w_orig = world[fi] if new_world is None else new_world
     com_ahead = model.com(world[ahead][None])[0]
-    sustained = sustained_pose(model, w_orig, ch, threat, com_ahead, ground)
-    startle = None
     si = None
+    ttc = float(np.clip(threat.ttc, 0.25, 1.0))
+    recognize = float(threat.impact_frame) - ttc * fps
     if threat.startle:
         # The startle is keyed where it peaks, 130-180 ms after recognition, and built on the mocap's
         # posture there: "following a short lookahead" (Section III-D) is the startle's own latency.
-        ttc = float(np.clip(threat.ttc, 0.25, 1.0))
-        recognize = float(threat.impact_frame) - ttc * fps
         key = startle_key(recognize, recognize + startle_delay_s * fps, fps)
         si = int(np.argmin(np.abs(frames - key)))
-        startle = startle_pose(model, world[si], frame_channels(pose, si), threat)
+    # The pelvis reaches the sustained pose from the startle key (whose pelvis is the mocap's) or from
+    # the recognition, in the time left before the impact.
+    start = recognize + (startle_delay_s * fps if threat.startle else 0.0)
+    budget = pelvis_budget_m(model, world, frames, w_orig, start, float(threat.impact_frame) - SLACK_S * fps,
+                             fps)
+    sustained = sustained_pose(model, w_orig, ch, threat, com_ahead, ground, pelvis_budget_m=budget)
+    startle = None if si is None else startle_pose(model, world[si], frame_channels(pose, si), threat)
     return AnticipationPoses(impact_index=fi, origination=ch, sustained=sustained, startle=startle,
                              startle_index=si, planted_at_impact=planted_fi, notes=notes, lookahead=la,
                              feet_from=src)
