@@ -1180,16 +1180,20 @@ class _Body:
     hips: np.ndarray                # (W, 2, 3) both hips of the blended pose
     ankles: np.ndarray              # (W, 2, 3) the ankles' targets
     leg_len: np.ndarray             # (2,)
-    soft: np.ndarray                # (W,) how much a leg near full stretch lets the body down
+    own_drop: np.ndarray            # (W, 2) the soft drop of the blended pose's hips over the ankles' targets
+    soft: np.ndarray                # (W,) 0 on and near the keys whose legs are the mocap's own, else 1
     chains_at: Callable[..., PoseState] | None = None
 
     def offset(self, shift_xy: np.ndarray) -> np.ndarray:
-        """(W, 3) the pelvis offset of a horizontal shift (W, 2): legs never snap straight."""
+        """(W, 3) the pelvis offset of a horizontal shift (W, 2): legs never snap straight.  The body is
+        let down by what the legs' soft reach asks beyond what the blended pose's own hips over the same
+        ankle targets ask: nothing where the offset is nil (the keys, whose legs are the mocap's or the
+        key pose's own, however near full stretch they are)."""
         off = self.root_shift.copy()
         off[:, :2] += shift_xy
-        drop = np.maximum(_soft_reach_drop(self.hips + off[:, None] - self.ankles, self.leg_len).max(axis=1),
-                          0.0)
-        off[:, 2] -= drop * self.soft
+        full = _soft_reach_drop(self.hips + off[:, None] - self.ankles, self.leg_len)
+        drop = np.maximum(full.max(axis=1) * self.soft, (full - self.own_drop).max(axis=1))
+        off[:, 2] -= np.maximum(drop, 0.0)
         return off
 
     def evaluate(self, shift_xy: np.ndarray, points_only: bool = False) -> PoseState:
@@ -1202,18 +1206,21 @@ def _limb_chains(rig: PointRig, win: _Window, pts: _Points, paths: _Paths, fps: 
     """The limbs' swivels (Section V-A-1): the blended limb's, turned onto the new root-end axis
     (:func:`chain_pole`), falling back on the keys' mid-joint directions (slerped) where the blended limb
     is straight; the elbows leaning where the hands pass close to the shoulders."""
-    k, frames, seg_idx, w = win.k, win.frames, win.seg_idx, win.w
+    k, seg_idx, w = win.k, win.seg_idx, win.w
     bpts, moc_pts, after = pts.blended, pts.mocap, pts.after
     wrist_t = {s: paths.wrists[:, j] for j, s in enumerate(SIDES)}
     ankle_t = paths.ankles
     chains = {"arm": ("shoulder", "elbow", "wrist"), "leg": ("hip", "knee", "ankle")}
-    # Legs never snap straight: near full stretch the body is let down a little, except on and near
-    # (within EDGE_S) the keys whose legs are the mocap's own (recognition, startle, return).
-    mocap_keys = [frames[0], frames[-1]] + ([win.startle_frame] if "st" in win.names else [])
-    away = np.min(np.abs(frames[:, None] - np.array(mocap_keys)[None]), axis=1)
-    body = _Body(paths.root_shift, bpts[:, [rig.role_point(f"hip_{s}") for s in SIDES]],
-                 np.stack([ankle_t[s] for s in SIDES], axis=1),
-                 np.array([sum(rig.leg_lengths[s]) for s in SIDES]), ease(away / (EDGE_S * fps)))
+    # Legs never snap straight: where the body's offset takes a hip toward full stretch from its ankle's
+    # target, the body is let down a little (by no more than the offset asks: not at all on the keys,
+    # where the offset is nil).
+    hips = bpts[:, [rig.role_point(f"hip_{s}") for s in SIDES]]
+    leg_len = np.array([sum(rig.leg_lengths[s]) for s in SIDES])
+    ankles = np.stack([ankle_t[s] for s in SIDES], axis=1)
+    mocap_keys = [win.frames[0], win.frames[-1]] + ([win.startle_frame] if "st" in win.names else [])
+    away = np.min(np.abs(win.frames[:, None] - np.array(mocap_keys)[None]), axis=1)
+    body = _Body(paths.root_shift, hips, ankles, leg_len, _soft_reach_drop(hips - ankles, leg_len),
+                 ease(away / (EDGE_S * fps)))
     off0 = body.offset(np.zeros((k, 2)))
     # Where the hands are the blended arm's (:func:`_paths`) they ride the body as the balance moves it
     # and lets it down: a hand fixed in the world while its shoulder shifts would turn the arm (and whip
