@@ -142,9 +142,11 @@ def test_the_struck_segment_moves_along_the_ball_and_momentum_is_accounted_for(w
     body, ball_change = exchange(res, ref)
     assert np.linalg.norm(ball_change) > 0.3 * ball.mass * np.linalg.norm(ball.velocity)
     assert body @ d > 0.0
-    # With the feet planted (kinematic) they take the rest, through the legs' joints: 21-45 % measured
-    # over the contact on this clip and the medicine ball, on Blender 4.2 and 5.0.
-    assert np.linalg.norm(body + ball_change) < 0.5 * np.linalg.norm(ball_change)
+    # With the feet planted (kinematic) they take the rest, through the legs' joints: of the ball's
+    # horizontal change, 18-45 % measured over the contact on this clip and the medicine ball, on
+    # Blender 4.2 and 5.0.  (Vertically the planted feet push too: the body gains up to 3.4 N s upward
+    # here that the ball did not give it, the floor's reaction through the legs.)
+    assert np.linalg.norm((body + ball_change)[:2]) < 0.5 * np.linalg.norm(ball_change[:2])
     # With every body free nothing outside takes any: the bodies take all of it (0.0 % measured; 1 %
     # allows for Bullet's float32 state).
     free = walk.run(ball, kinematic=())
