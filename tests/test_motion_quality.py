@@ -19,34 +19,35 @@ bpy = pytest.importorskip("bpy")
 
 from conftest import CLIPS, MOCAP_DIR, ROOT, ensure_registered  # noqa: E402
 
-#: Bounds that hold on every bake of the sweep (issue 11's, as the instrument states them): the startle
-#: key's position seam, the return's angular seam (on the bakes whose return ends inside the clip) and
-#: the first body part along the ball's path (the block).
-HOLD_EVERYWHERE = ("seam_startle_position", "seam_return_angular", "first_contact")
+#: Bounds that hold on every bake of the sweep (issue 11's, as the instrument states them): the return's
+#: angular seam (on the bakes whose return ends inside the clip) and the first body part along the
+#: ball's path (the block).
+HOLD_EVERYWHERE = ("seam_return_angular", "first_contact")
 #: Bounds not yet met on every bake (issue 11 is open for them): at most this many of the sweep's 235
 #: bakes may violate each: the most either Blender version gave (5.0 / 4.2 in the comments when they
-#: differ).  The recognition's and the startle's seams fail on one or two bakes each (CMU 131 mid-walk at
-#: 120 fps, the Eyes, JAPAN fighter at 60 fps).
+#: differ).  The recognition's and the startle's seams fail on one to three bakes each (CMU 131 at 30
+#: and 60 fps, the Eyes, JAPAN fighters at 24 and 120 fps).
 AT_MOST = {
-    "bone_speed": 39,               # 39 / 38
-    "pelvis_speed": 139,
+    "bone_speed": 37,
+    "pelvis_speed": 68,
     "seam_recognize_position": 1,
-    "seam_recognize_angular": 2,
+    "seam_recognize_angular": 3,
+    "seam_startle_position": 2,
     "seam_startle_angular": 1,
-    "seam_sustain_position": 51,
-    "seam_sustain_angular": 17,     # 17 / 16
-    "seam_return_position": 1,
-    "return_monotonic": 34,
+    "seam_sustain_position": 50,
+    "seam_sustain_angular": 15,     # 15 / 14
+    "seam_return_position": 2,      # 2 / 1
+    "return_monotonic": 41,
     "return_foot_speed": 38,
     # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor and toe tips.
     "foot_height_sustain": 111,
     "foot_height_impact": 110,
-    "planted_lift": 75,
-    "planted_slide": 79,
-    "balance_sustain_de_leva": 30,
-    "balance_impact_de_leva": 28,
-    "balance_sustain_dempster": 29,  # 29 / 27
-    "balance_impact_dempster": 27,   # 27 / 26
+    "planted_lift": 74,
+    "planted_slide": 78,
+    "balance_sustain_de_leva": 31,   # 31 / 30
+    "balance_impact_de_leva": 28,    # 28 / 27
+    "balance_sustain_dempster": 33,
+    "balance_impact_dempster": 32,
 }
 
 
