@@ -90,6 +90,9 @@ PASS_NEAR: tuple[float, float] = (0.15, 0.5)
 #: A leg stretched beyond the first fraction of its length is eased (the body let down) so that it never
 #: stretches beyond the second: the knee does not snap straight.
 SOFT_REACH: tuple[float, float] = (0.999, 0.9995)
+#: A foot in the air at the impact swings to its landing in sped-up mocap time (:func:`_swing_time`)
+#: after a step whose ankle rises at most this much (m) above its landing (not after a kick).
+STEP_RISE_M: float = 0.25
 #: The most (m/s) the balance shift's fade adds to the pelvis's speed (the quality bound's allowance over
 #: the capture's own pelvis).
 PELVIS_EXTRA_M_S: float = 0.5
@@ -328,25 +331,35 @@ def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarra
 
 def _foot_track(seg_idx: np.ndarray, w: np.ndarray, segs: list[Segment], ends_of: list[str],
                 moc: np.ndarray, keys: dict[str, np.ndarray], key_index: dict[str, int],
-                rotations: bool = False) -> np.ndarray:
+                rotations: bool = False, swing: np.ndarray | None = None) -> np.ndarray:
     """A foot's blend (W, ...) from the track of each segment's first key to its last's (Section V-A).
 
     The feet follow the mocap in real time, so that their contacts keep the mocap's timing: each key
     is a track (:data:`KEY_KIND`), except that the sustained key ends the approach as a displacement
-    of the mocap (and is held from there).  ``moc`` (W, ...) is the mocap foot's value on every frame
-    of the window (points, or unit quaternions with ``rotations``: slerped, and displaced by right
-    multiplication), ``keys`` each key's value and ``key_index`` the window index of each key's frame.
+    of the mocap (and is held from there).  ``moc`` (W, C, ...) is the mocap foot's value on every
+    frame of the window (points, or unit quaternions with ``rotations``: slerped, and displaced by
+    right multiplication), ``keys`` each key's value and ``key_index`` the window index of each key's
+    frame.  ``swing`` (W, C): the window index (fractional) of the mocap frame each column's sustained
+    track shows on each frame (:func:`_swing_time`: a free foot put down where the mocap lands it
+    swings there with the mocap's own lift, sped up, instead of gliding along a displacement).
     """
     tracks: dict[tuple[str, str], np.ndarray] = {}
+
+    def sped(name: str) -> np.ndarray:                  # (W, C, ...) the mocap on each column's swing time
+        if swing is None or name != "sus":
+            return moc
+        cols = [_sample(moc[:, c], swing[:, c], rotations) for c in range(moc.shape[1])]
+        return np.stack(cols, axis=1)
 
     def track(name: str, kind: str) -> np.ndarray:      # (W, ...) a key's track on every frame
         if kind == MOCAP:
             return moc
         if (name, kind) not in tracks:
             if kind == DISPLACED:
-                at = moc[key_index[name]]
-                tracks[name, kind] = (quaternion_multiply(moc, quaternion_multiply(quat_conj(at), keys[name]))
-                                      if rotations else moc + (keys[name] - at))
+                m = sped(name)
+                at = m[key_index[name]]
+                tracks[name, kind] = (quaternion_multiply(m, quaternion_multiply(quat_conj(at), keys[name]))
+                                      if rotations else m + (keys[name] - at))
             else:
                 tracks[name, kind] = np.broadcast_to(keys[name], moc.shape)
         return tracks[name, kind]
@@ -367,6 +380,45 @@ def _foot_track(seg_idx: np.ndarray, w: np.ndarray, segs: list[Segment], ends_of
     if rotations:
         return slerp(a, b, np.broadcast_to(w.reshape((-1,) + (1,) * (moc.ndim - 2)), a.shape[:-1]))
     return a + w.reshape((-1,) + (1,) * (moc.ndim - 1)) * (b - a)
+
+
+def _swing_sources(win: _Window, poses: AnticipationPoses, model: RigModel,
+                   win_world: np.ndarray) -> dict[str, int]:
+    """Side -> the window index of the mocap frame a foot in the air at the impact was put down from
+    (Section III-B: :attr:`.anticipation.AnticipationPoses.feet_from`), where the mocap has it planted
+    (a landing; not a foot put down at its look-ahead while the mocap's is still high), after a step:
+    its ankle no higher on the way there (from the sustained key) than :data:`STEP_RISE_M` above its
+    landing (not a kick, whose replay would raise the foot where the mocap still stands on it)."""
+    out = {}
+    sus = win.key_index["sus"]
+    for s, j in poses.feet_from.items():
+        i = int(j) - win.first
+        if poses.planted_at_impact.get(s, True) or not (sus < i < win.k) or not win.flags[s][i]:
+            continue
+        z = win_world[sus:i + 1, model.skeleton.index(model.role_map[f"ankle_{s}"][0]), 2, 3]
+        if (z.max() - z[-1]) * model.metres_per_unit <= STEP_RISE_M:
+            out[s] = i
+    return out
+
+
+def _swing_time(win: _Window, source: dict[str, int], columns: list[str]) -> np.ndarray | None:
+    """(W, C) for each foot column (its side in ``columns``) the window index of the mocap frame its
+    sustained key's track shows: real time, except for a foot whose key pose comes from the mocap's
+    landing after the impact (``source``: side -> its window index, :func:`_swing_sources`), whose time
+    runs ahead from the recognition (eased in and out) so that it reaches the landing at the sustained
+    key: the foot lifts, swings and lands as the mocap's does, in the time the threat leaves, instead of
+    gliding to the landing along a displacement.  None when no foot's does."""
+    k, sus = win.k, win.key_index["sus"]
+    idx = np.arange(k, dtype=float)
+    out = np.repeat(idx[:, None], len(columns), axis=1)
+    ahead = False
+    for c, side in enumerate(columns):
+        j = source.get(side)
+        if j is None or j <= sus or sus <= 0:
+            continue
+        out[:, c] = np.minimum(idx + ease(np.clip(idx / sus, 0.0, 1.0)) * (j - sus), k - 1)
+        ahead = True
+    return out if ahead else None
 
 
 @dataclass
@@ -979,11 +1031,12 @@ def _blend_pose(model: RigModel, clip: PoseChannels, win: _Window, win_world: np
                                                                                   for n in names])]))
     moc_f = np.concatenate([q_clip[:, toes], q_a[:k]], axis=1)            # (W, toes + ankles, 4)
     keys_f = {n: np.concatenate([key_rot[n][toes], q_a[k + i]]) for i, n in enumerate(names)}
-    q_f = _foot_track(win.seg_idx, win.w, win.segs, win.ends_of, moc_f, keys_f, win.key_index, rotations=True)
+    sides = [s for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []] + list(SIDES)
+    q_f = _foot_track(win.seg_idx, win.w, win.segs, win.ends_of, moc_f, keys_f, win.key_index, rotations=True,
+                      swing=_swing_time(win, _swing_sources(win, poses, model, win_world), sides))
     foot_steps = [win.steps[s] for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []]
     q_f = _follow_steps(q_f, moc_f, keys_f["sus"], foot_steps + [win.steps[s] for s in SIDES], win.w_ret,
                         win.key_index["sus"], True)
-    sides = [s for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []] + list(SIDES)
     fade = np.where(win.frames > win.frames[-1] - 1e-9, 0.0, 1.0 - win.w_ret)
     q_f = _pin_planted(q_f, moc_f, np.stack([win.flags[s] for s in sides], axis=1), win.impact,
                        fade, rotations=True)
@@ -1065,7 +1118,8 @@ class _Paths:
     arm_blend: np.ndarray           # (W, S) frames whose wrist is the blended arm's, not a line's
 
 
-def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float) -> _Paths:
+def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float,
+           swing: dict[str, int] | None = None) -> _Paths:
     """Every point displaced from the mocap toward the keys as the pose is (the body's root and COM_des);
     the ankles as the feet are; straight lines between the keys for the wrists, each hand paced by the
     arm's turn where its line passes close to the shoulder (Section V-A-1), except where a line would
@@ -1079,7 +1133,7 @@ def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float) 
     a_pts = [rig.role_point(f"ankle_{s}") for s in SIDES]
     moc_a = moc_pts[:, a_pts]
     pa = _foot_track(seg_idx, w, win.segs, ends_of, moc_a, {n: p[a_pts] for n, p in key_pts.items()},
-                     win.key_index)
+                     win.key_index, swing=_swing_time(win, swing or {}, list(SIDES)))
     pa = _follow_steps(pa, moc_a, key_pts["sus"][a_pts], [win.steps[s] for s in SIDES], win.w_ret,
                        win.key_index["sus"])
     fade = np.where(pts.after, 0.0, 1.0 - win.w_ret)
@@ -1379,7 +1433,8 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     pts = _window_points(model, world, win, win_world, blend, t)
     rig = pts.rig
     support = _support_side(pts, planted, win.first)                  # the root of the chain
-    paths = _paths(rig, win, pts, support, fps)                       # the root's, ankles' and hands' paths
+    swing = _swing_sources(win, poses, model, win_world)
+    paths = _paths(rig, win, pts, support, fps, swing)                # the root's, ankles' and hands' paths
     body = _limb_chains(rig, win, pts, paths, fps)                    # the swivels, the chains to the paths
     state = body.evaluate(np.zeros((win.k, 2)), points_only=True)
     com_des = _com_des(win, pts, paths, state, ground, max_h, mpu, fps)
