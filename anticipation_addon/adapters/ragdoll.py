@@ -50,10 +50,12 @@ from .rig_read import RigError, scene_fps
 
 #: Substep length (s) the default substeps per frame aim at: 5 substeps at 120 fps, 20 at 30 fps.
 SUBSTEP_S: float = 1.0 / 600.0
-#: Bullet's solver iterations per substep.  On cmu_02_01_walk at 120 fps (volleyball, 26 m/s) 5 keeps the
-#: joint gap at 0.25 cm (10: 0.17 cm) and the same forearm struck; fewer substeps (2 or 3 a frame) keep the
-#: gap under 0.5 cm too but make higher tension no longer yield less and the keys miss the bodies by 0.4 mm.
-SOLVER_ITERATIONS: int = 5
+#: Bullet's solver iterations per substep.  On cmu_02_01_walk at 120 fps (volleyball, 26 m/s) 5 keep the
+#: joint gap at 0.25 cm (10: 0.17 cm) and the same forearm struck, but on the Eyes, JAPAN fighter at 30 fps
+#: (frame 263, a foot landing at the switch) 5 leave 0.61 cm at the knee on the first frame, 10 0.18 cm;
+#: fewer substeps (2 or 3 a frame) keep the walk's gap under 0.5 cm too but make higher tension no longer
+#: yield less and the keys miss the bodies by 0.4 mm.
+SOLVER_ITERATIONS: int = 10
 #: Restitution of the ball (a volleyball bounces back at about 0.7 of its speed off a hard floor) and
 #: of the bodies (soft tissue); Bullet multiplies the two.
 BALL_RESTITUTION: float = 0.7
