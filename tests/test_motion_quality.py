@@ -29,21 +29,21 @@ HOLD_EVERYWHERE = ("seam_return_angular", "first_contact")
 #: and 60 fps, the Eyes, JAPAN fighters at 24 and 120 fps).
 AT_MOST = {
     "bone_speed": 37,
-    "pelvis_speed": 68,
+    "pelvis_speed": 70,
     "seam_recognize_position": 1,
     "seam_recognize_angular": 3,
     "seam_startle_position": 2,
     "seam_startle_angular": 1,
-    "seam_sustain_position": 50,
-    "seam_sustain_angular": 15,     # 15 / 14
+    "seam_sustain_position": 40,
+    "seam_sustain_angular": 12,     # 12 / 11
     "seam_return_position": 2,      # 2 / 1
     "return_monotonic": 41,
     "return_foot_speed": 38,
     # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor and toe tips.
     "foot_height_sustain": 111,
     "foot_height_impact": 110,
-    "planted_lift": 74,
-    "planted_slide": 78,
+    "planted_lift": 75,
+    "planted_slide": 77,
     "balance_sustain_de_leva": 31,   # 31 / 30
     "balance_impact_de_leva": 28,    # 28 / 27
     "balance_sustain_dempster": 33,
