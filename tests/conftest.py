@@ -100,6 +100,23 @@ def chain_armature(name: str, bones: list[str], start: tuple = (0.0, 0.0, 1.0),
     return obj
 
 
+def other_rig_action(name: str | None = None):
+    """An action (renamed ``name``) keyed on a new one-chain armature, whose bones map to no role of a
+    humanoid rig; the active object is left as it was."""
+    import bpy
+
+    keep = bpy.context.view_layer.objects.active
+    other = chain_armature("Other", ["a", "b", "c"])
+    for f in (1, 20):
+        for pb in other.pose.bones:
+            pb.keyframe_insert("rotation_quaternion", frame=f)
+    bpy.context.view_layer.objects.active = keep
+    act = other.animation_data.action
+    if name is not None:
+        act.name = name
+    return act
+
+
 @pytest.fixture(scope="module")
 def addon():
     """The add-on registered, and unregistered afterwards if this module registered it."""

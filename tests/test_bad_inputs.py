@@ -23,7 +23,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from conftest import action_keys, chain_armature, import_clip, reset_blender  # noqa: E402
+from conftest import action_keys, chain_armature, import_clip, other_rig_action, reset_blender  # noqa: E402
 
 CLIP = "cmu_02_01_walk"          # 343 frames at 120 fps, CMU units
 FRAME = 150
@@ -319,17 +319,6 @@ def test_an_impact_on_the_last_frames_warns_that_the_return_is_cut(walk, capfd):
     assert not [w for w in check_object(thr).warnings if "cut short" in w]
 
 
-def _other_rig_action():
-    """An action keyed on a one-chain armature (bones no role of the walk's rig maps to)."""
-    keep = bpy.context.view_layer.objects.active
-    other = chain_armature("Other", ["a", "b", "c"])
-    for f in (1, 20):
-        for pb in other.pose.bones:
-            pb.keyframe_insert("rotation_quaternion", frame=f)
-    bpy.context.view_layer.objects.active = keep
-    return other.animation_data.action
-
-
 @pytest.mark.parametrize("case, match", [
     ("search without a library", r"needs a reaction library"),
     ("a library naming no action", r"no action is in the reaction library 'falls'"),
@@ -347,7 +336,7 @@ def test_a_reaction_library_that_cannot_be_used_refuses_the_bake_and_changes_not
     if case == "an empty library":
         bpy.data.actions.new("empty fall")["anticipation_reaction"] = "falls"
     elif case == "a library on another rig":
-        _other_rig_action()["anticipation_reaction"] = "falls"
+        other_rig_action()["anticipation_reaction"] = "falls"
     before = state(walk, walk.animation_data.action)
     text = _bake_refused(thr, match)
     assert len(text.strip().splitlines()) == 1, text

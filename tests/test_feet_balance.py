@@ -36,6 +36,20 @@ TOL_M = 0.01
 RNG = np.random.default_rng(1111)
 
 
+def _capture_floors(name: str):
+    """The clip imported, the instrument's reading of it and the floor under each foot: (armature,
+    scene, capture, fps, metres per unit, side -> (F,) floor m)."""
+    from anticipation_addon.adapters import bake, check
+
+    arm = import_clip(name)
+    scene = bpy.context.scene
+    source, slot, _ = bake.source_of(arm)
+    cap = check.Capture(arm, source, slot, scene)
+    fps = scene.render.fps / scene.render.fps_base
+    mpu = cap.metres_per_unit
+    return arm, scene, cap, fps, mpu, quality.foot_floors(cap.motion, cap.body, fps, mpu)
+
+
 # ---------------------------------------------------------------------------------------------------
 # The instrument: the capture stands on its own floor
 # ---------------------------------------------------------------------------------------------------
@@ -47,15 +61,7 @@ def test_the_capture_stands_on_its_own_floor(addon, name):
     frames.  (With the floor taken as the 5th percentile of each foot's lowest point over the clip, the
     CMU walk's standing feet read 3 cm up, CMU 131's 6 cm: the floor is where the capture rests its feet,
     and those floors are not level.)"""
-    from anticipation_addon.adapters import bake, check
-
-    arm = import_clip(name)
-    scene = bpy.context.scene
-    source, slot, _ = bake.source_of(arm)
-    cap = check.Capture(arm, source, slot, scene)
-    fps = scene.render.fps / scene.render.fps_base
-    mpu = cap.metres_per_unit
-    floors = quality.foot_floors(cap.motion, cap.body, fps, mpu)
+    _arm, _scene, cap, fps, mpu, floors = _capture_floors(name)
     heights = []
     for s in quality.SIDES:
         pts = cap.motion.points[:, cap.body.feet[s]] * mpu
@@ -75,15 +81,9 @@ def test_a_foot_rolling_onto_its_toes_keeps_its_toes_on_the_floor(addon):
     """Mocap feet mostly end at the ball: the instrument's foot has a toe tip, so the Eyes, JAPAN
     fighter's foot with its heel raised 2-5 cm on frames the clip's own analysis has it planted (its
     toes down) reads within 1 cm of the floor on most of them; without the toe tip, on at most half."""
-    from anticipation_addon.adapters import analysis, bake, check
+    from anticipation_addon.adapters import analysis
 
-    arm = import_clip("eyesjapan_fighting-01-provocation-takiguchi")
-    scene = bpy.context.scene
-    source, slot, _ = bake.source_of(arm)
-    cap = check.Capture(arm, source, slot, scene)
-    fps = scene.render.fps / scene.render.fps_base
-    mpu = cap.metres_per_unit
-    floors = quality.foot_floors(cap.motion, cap.body, fps, mpu)
+    arm, scene, cap, fps, mpu, floors = _capture_floors("eyesjapan_fighting-01-provocation-takiguchi")
     planted = analysis.analyse(arm, scene).support.planted
     nb = cap.body.n_bones
     with_toe, without = [], []

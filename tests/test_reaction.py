@@ -25,7 +25,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from conftest import action_keys, chain_armature, import_clip  # noqa: E402
+from conftest import action_keys, import_clip, other_rig_action  # noqa: E402
 
 from anticipation_addon import compat  # noqa: E402
 from anticipation_addon.adapters.bake import bake_threat, create_threat  # noqa: E402
@@ -268,19 +268,6 @@ def test_the_source_and_the_library_keep_every_key(lib, hits):
         assert all(np.array_equal(cur[k], v) for k, v in keys[name].items()), name
 
 
-def _another_rig_action():
-    """An action keyed on a one-chain armature (bones that map to no role of the clip's rig)."""
-    scene_arm = bpy.context.view_layer.objects.active
-    other = chain_armature("Other", ["a", "b", "c"])
-    for f in (1, 20):
-        for pb in other.pose.bones:
-            pb.keyframe_insert("rotation_quaternion", frame=f)
-    act = other.animation_data.action
-    act.name = "other_fall"
-    bpy.context.view_layer.objects.active = scene_arm
-    return act
-
-
 @pytest.mark.parametrize("case", ["search without a library", "a library naming no action",
                                   "an empty library", "a library on another rig"])
 def test_a_library_that_cannot_be_used_is_refused_and_nothing_changes(lib, case):
@@ -297,7 +284,7 @@ def test_a_library_that_cannot_be_used_is_refused_and_nothing_changes(lib, case)
         made.append(empty)
         words = "is empty"
     else:
-        other = _another_rig_action()
+        other = other_rig_action("other_fall")
         other["anticipation_reaction"] = name
         made.append(other)
         words = "is for another rig"

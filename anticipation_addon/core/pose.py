@@ -331,25 +331,19 @@ class PointRig:
         base = np.broadcast_to(self.frame_positions, (k,) + self.frame_positions.shape[1:])
         chains = self._chains(k, base, wrist_targets, swivels, arm_poles, True, ankle_targets, leg_poles)
         fresh = self._fresh_chains(chains, k, outward) if len(self.frame_positions) in (1, k) else None
-        ride = None
-        if wrist_ride:
-            ride = np.concatenate([np.broadcast_to(np.asarray(wrist_ride.get(c[0][4:], 0.0), float), (k,))
-                                   if c[0].startswith("arm_") else np.zeros(k) for c in chains])
-
-        def riding(pelvis_offset: np.ndarray | None):
-            """The wrists' targets of this offset: (the fresh chains' rows, the targets by side)."""
-            if ride is None or pelvis_offset is None:
-                return None, wrist_targets
-            off = np.asarray(pelvis_offset, float).reshape(k, 3)
-            rows = None if fresh is None else fresh.targets + ride[:, None] * np.tile(off, (len(chains), 1))
-            by_side = {s: np.broadcast_to(t, (k, 3))
-                       + np.asarray(wrist_ride.get(s, 0.0), float).reshape(-1, 1) * off
-                       for s, t in (wrist_targets or {}).items()}
-            return rows, by_side
+        # Each chain row's share of the pelvis offset its target moves with (legs: none).
+        ride = None if not wrist_ride else np.concatenate([
+            np.broadcast_to(np.asarray(wrist_ride.get(c[0][4:], 0.0), float), (k,))
+            if c[0].startswith("arm_") else np.zeros(k) for c in chains])
 
         def evaluate(pelvis_offset: np.ndarray | None = None, track: np.ndarray | None = None) -> PoseState:
-            rows, wrists = riding(pelvis_offset)
+            off = None
+            if ride is not None and pelvis_offset is not None:
+                off = np.asarray(pelvis_offset, float).reshape(k, 3)
             if fresh is None:
+                wrists = wrist_targets if off is None else {
+                    s: np.broadcast_to(t, (k, 3)) + np.asarray(wrist_ride.get(s, 0.0), float)[..., None] * off
+                    for s, t in (wrist_targets or {}).items()}
                 return self.evaluate(k, Moves(pelvis_offset=pelvis_offset, wrist_targets=wrists,
                                               swivels=swivels, arm_poles=arm_poles, fix_feet=True,
                                               ankle_targets=ankle_targets, outward=outward,
@@ -358,6 +352,7 @@ class PointRig:
             if pelvis_offset is not None:
                 pts += np.asarray(pelvis_offset, float).reshape(k, 1, 3)
             reached: dict[str, np.ndarray] = {}
+            rows = None if off is None else fresh.targets + ride[:, None] * np.tile(off, (len(chains), 1))
             deltas = fresh.solve(pts, base, reached, track, targets=rows)
             return PoseState(points=pts, deltas=deltas, reached=reached)
 

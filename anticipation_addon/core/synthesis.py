@@ -998,7 +998,7 @@ class _Blend:
 
 
 def _blend_pose(model: RigModel, clip: PoseChannels, win: _Window, win_world: np.ndarray,
-                poses: AnticipationPoses) -> _Blend:
+                poses: AnticipationPoses, swing: dict[str, int]) -> _Blend:
     """Rotations and locations: the mocap in warped time displaced toward the startle and sustained keys,
     held, and blended back (Section V-A); the feet's bones as the feet follow the mocap (V-A)."""
     skel = model.skeleton
@@ -1033,7 +1033,7 @@ def _blend_pose(model: RigModel, clip: PoseChannels, win: _Window, win_world: np
     keys_f = {n: np.concatenate([key_rot[n][toes], q_a[k + i]]) for i, n in enumerate(names)}
     sides = [s for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []] + list(SIDES)
     q_f = _foot_track(win.seg_idx, win.w, win.segs, win.ends_of, moc_f, keys_f, win.key_index, rotations=True,
-                      swing=_swing_time(win, _swing_sources(win, poses, model, win_world), sides))
+                      swing=_swing_time(win, swing, sides))
     foot_steps = [win.steps[s] for s in SIDES for _ in model.role_map.get(f"toe_{s}") or []]
     q_f = _follow_steps(q_f, moc_f, keys_f["sus"], foot_steps + [win.steps[s] for s in SIDES], win.w_ret,
                         win.key_index["sus"], True)
@@ -1119,7 +1119,7 @@ class _Paths:
 
 
 def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float,
-           swing: dict[str, int] | None = None) -> _Paths:
+           swing: dict[str, int]) -> _Paths:
     """Every point displaced from the mocap toward the keys as the pose is (the body's root and COM_des);
     the ankles as the feet are; straight lines between the keys for the wrists, each hand paced by the
     arm's turn where its line passes close to the shoulder (Section V-A-1), except where a line would
@@ -1133,7 +1133,7 @@ def _paths(rig: PointRig, win: _Window, pts: _Points, support: str, fps: float,
     a_pts = [rig.role_point(f"ankle_{s}") for s in SIDES]
     moc_a = moc_pts[:, a_pts]
     pa = _foot_track(seg_idx, w, win.segs, ends_of, moc_a, {n: p[a_pts] for n, p in key_pts.items()},
-                     win.key_index, swing=_swing_time(win, swing or {}, list(SIDES)))
+                     win.key_index, swing=_swing_time(win, swing, list(SIDES)))
     pa = _follow_steps(pa, moc_a, key_pts["sus"][a_pts], [win.steps[s] for s in SIDES], win.w_ret,
                        win.key_index["sus"])
     fade = np.where(pts.after, 0.0, 1.0 - win.w_ret)
@@ -1429,11 +1429,11 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     max_h = HEIGHT_TOL_M / mpu         # the clip analysis' contact height (one polygon for both)
     win = _window(np.asarray(clip.frames, float), t, poses.startle is not None, planted, fps)
     win_world = world[win.sel]
-    blend = _blend_pose(model, clip, win, win_world, poses)          # the displacement map, the feet's bones
+    swing = _swing_sources(win, poses, model, win_world)             # free feet landing after a step
+    blend = _blend_pose(model, clip, win, win_world, poses, swing)   # the displacement map, the feet's bones
     pts = _window_points(model, world, win, win_world, blend, t)
     rig = pts.rig
     support = _support_side(pts, planted, win.first)                  # the root of the chain
-    swing = _swing_sources(win, poses, model, win_world)
     paths = _paths(rig, win, pts, support, fps, swing)                # the root's, ankles' and hands' paths
     body = _limb_chains(rig, win, pts, paths, fps)                    # the swivels, the chains to the paths
     state = body.evaluate(np.zeros((win.k, 2)), points_only=True)

@@ -102,9 +102,8 @@ def timing(impact_frame: float, fps: float, ttc: float, startle: bool = True,
         st = None  # no room for a startle before the sustained pose
     hold_end = impact_frame + hold_s * fps
     ret = hold_end + return_s * fps
-    end = float(last_frame) if last_frame is not None and ret > last_frame + 1e-6 else None
     return Timing(recognize=rec, startle=st, sustain=sustain, impact=float(impact_frame), hold_end=hold_end,
-                  ret=ret, fps=float(fps), end=end)
+                  ret=ret, fps=float(fps), end=_clip_end(ret, last_frame))
 
 
 def return_seconds(turn_deg: float, travel_m: float) -> float:
@@ -121,9 +120,12 @@ def with_return(t: Timing, return_s: float, last_frame: float | None = None) -> 
     """``t`` with a return of ``return_s`` seconds after its hold (the window ending at the clip's
     ``last_frame`` if the return runs past it, as :func:`timing` does)."""
     ret = t.hold_end + return_s * t.fps
-    last = float(last_frame) if last_frame is not None else t.end
-    end = last if last is not None and ret > last + 1e-6 else None
-    return replace(t, ret=ret, end=end)
+    return replace(t, ret=ret, end=_clip_end(ret, last_frame if last_frame is not None else t.end))
+
+
+def _clip_end(ret: float, last_frame: float | None) -> float | None:
+    """:attr:`Timing.end`: the clip's last frame when the return ``ret`` runs past it, else None."""
+    return float(last_frame) if last_frame is not None and ret > last_frame + 1e-6 else None
 
 
 def ease(t: np.ndarray) -> np.ndarray:
