@@ -194,20 +194,28 @@ def _put_markers(scene: bpy.types.Scene, threat_name: str, frames: dict[str, int
         scene.timeline_markers.new(name, frame=int(frame))
 
 
+def _simulated(sim: RagdollResult, model, base, frames: np.ndarray, then: str):
+    """(``base`` with the simulated frames in, the simulation's channels, index of the switch, of the
+    release: the last simulated frame); ImpactError when no frame is left after the release for what
+    comes ``then`` (a phrase: "return to the capture")."""
+    sim_pose = sim.pose_channels(model)
+    pose = base.copy()
+    i_s = int(np.searchsorted(frames, sim.frames[0]))
+    i_r = i_s + len(sim.frames) - 1
+    if i_r >= len(frames) - 1:
+        raise ImpactError(f"the impact leaves no frames after the release (frame {int(sim.frames[-1])}) "
+                          f"to {then} before the clip ends (frame {int(frames[-1])})")
+    pose.rotation[i_s:i_r + 1] = sim_pose.rotation
+    pose.location[i_s:i_r + 1] = sim_pose.location
+    return pose, sim_pose, i_s, i_r
+
+
 def _response_pose(sim: RagdollResult, model, base, capture, frames: np.ndarray, ret: int,
                    result: BakeResult):
     """(the result's channels with the simulation and the blend in, index of the switch, of the release,
     of the first frame back on the capture, warnings)."""
-    sim_pose = sim.pose_channels(model)
-    pose = base.copy()
-    i_s = int(np.searchsorted(frames, sim.frames[0]))
-    i_r = i_s + len(sim.frames) - 1            # the release: the last simulated frame
+    pose, sim_pose, i_s, i_r = _simulated(sim, model, base, frames, "return to the capture")
     warnings = []
-    if i_r >= len(frames) - 1:
-        raise ImpactError(f"the impact leaves no frames after the release (frame {int(sim.frames[-1])}) "
-                          f"to return to the capture before the clip ends (frame {int(frames[-1])})")
-    pose.rotation[i_s:i_r + 1] = sim_pose.rotation
-    pose.location[i_s:i_r + 1] = sim_pose.location
     offsets = rotation_offsets(sim_pose.rotation[-1], capture.rotation[i_r])
     angle = float(np.linalg.norm(offsets, axis=-1).max())
     least = max(ret - int(sim.frames[-1]), int(math.ceil(result.timing.ret - result.timing.hold_end)))
@@ -242,15 +250,7 @@ def _reaction_pose(sim: RagdollResult, model, base, frames: np.ndarray, lib: Lib
     switch, of the release, of the first frame on the reaction, warnings, the transition).
 
     After the reaction clip's last frame its last pose is held to the result's end."""
-    sim_pose = sim.pose_channels(model)
-    pose = base.copy()
-    i_s = int(np.searchsorted(frames, sim.frames[0]))
-    i_r = i_s + len(sim.frames) - 1
-    if i_r >= len(frames) - 1:
-        raise ImpactError(f"the impact leaves no frames after the release (frame {int(sim.frames[-1])}) "
-                          f"to blend into the reaction before the clip ends (frame {int(frames[-1])})")
-    pose.rotation[i_s:i_r + 1] = sim_pose.rotation
-    pose.location[i_s:i_r + 1] = sim_pose.location
+    pose, sim_pose, i_s, i_r = _simulated(sim, model, base, frames, "blend into the reaction")
     n_after = len(frames) - 1 - i_r
     tr = transition_into(lib, model, sim.bone_world, sim_pose, n_after)
     pose.rotation[i_r + 1:], pose.location[i_r + 1:] = tr.blend.rotation, tr.blend.location
