@@ -189,7 +189,7 @@ def test_the_users_action_is_untouched_and_the_bake_is_kept_outside_the_impact(w
         assert np.array_equal(new[early], keys[early]), k
 
 
-def test_two_runs_key_the_same():
+def test_two_runs_key_the_same(addon):
     keys = []
     for _ in range(2):
         arm, scene, thr, res = _bake(FIGHT, 60)
@@ -198,6 +198,22 @@ def test_two_runs_key_the_same():
         keys.append((action_keys(res.action, arm), action_keys(res.path_action, res.flight)))
     for a, b in zip(keys[0], keys[1], strict=True):
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_repeated_simulations_of_one_bake_are_identical(addon):
+    """The tension schedule changes the springs' gains mid-simulation; ten simulations of the same bake
+    still give bit-identical bodies on every frame (the gains must reach Bullet on the same step every
+    time, whatever Blender's threads do)."""
+    from anticipation_addon.adapters.ragdoll import simulate
+
+    arm, scene, _thr, res = _bake(FIGHT, 60)
+    impact = int(res.markers["impact"])
+    runs = [simulate(arm, scene, res.action, res.poses.threat, impact, until_release=False).body_world
+            for _ in range(10)]
+    moved = np.linalg.norm(runs[0][-1, :, :3, 3] - runs[0][0, :, :3, 3], axis=-1).max()
+    assert moved > 0.05, moved                        # the ball moved the body: a real simulation
+    for r in runs[1:]:
+        assert r.shape == runs[0].shape and np.array_equal(r, runs[0])
 
 
 def test_a_miss_changes_nothing(addon):

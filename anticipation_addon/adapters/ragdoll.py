@@ -163,10 +163,9 @@ def _capsule_mesh(name: str, ends: np.ndarray, radius: float) -> bpy.types.Mesh:
     return mesh
 
 
-def _key(obj: bpy.types.Object, action_name: str, curves: list[tuple[str, int, np.ndarray, np.ndarray]],
-         interpolation: int = 0) -> bpy.types.Action:
-    """A new action on ``obj`` with (data path, index, frames, values) curves, keys CONSTANT (0) or
-    LINEAR (1)."""
+def _key(obj: bpy.types.Object, action_name: str,
+         curves: list[tuple[str, int, np.ndarray, np.ndarray]]) -> bpy.types.Action:
+    """A new action on ``obj`` with (data path, index, frames, values) curves, keys CONSTANT."""
     action = bpy.data.actions.new(action_name)
     writer = compat.FCurveWriter(action, obj)
     for path, index, frames, values in curves:
@@ -175,7 +174,7 @@ def _key(obj: bpy.types.Object, action_name: str, curves: list[tuple[str, int, n
         co = np.empty(2 * len(frames))
         co[0::2], co[1::2] = frames, values
         fc.keyframe_points.foreach_set("co", co)
-        fc.keyframe_points.foreach_set("interpolation", [interpolation] * len(frames))
+        fc.keyframe_points.foreach_set("interpolation", [0] * len(frames))
         fc.update()
     compat.assign_action(obj, action, writer.slot)
     return action
@@ -412,6 +411,19 @@ def _place(ob: bpy.types.Object, m: np.ndarray) -> None:
     ob.rotation_quaternion = _quaternions(m[None, :3, :3])[0].tolist()
 
 
+def _set_gains(joints: list[tuple[int, bpy.types.Object]], gains: np.ndarray) -> None:
+    """Give the joints' springs ``gains`` (stiffness|damping, N, 3) before the next step (Section V-C, the
+    tension schedule).  They are written to the evaluated constraints, whose setters hand them to
+    Bullet's live constraints at once (the originals hold no live constraint)."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    stiff, damp = gains
+    for i, e in joints:
+        c = e.evaluated_get(dg).rigid_body_constraint
+        for k, a in enumerate("xyz"):
+            setattr(c, f"spring_stiffness_ang_{a}", float(stiff[i, k]))
+            setattr(c, f"spring_damping_ang_{a}", float(damp[i, k]))
+
+
 def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray, frames: np.ndarray,
          tau: np.ndarray, start: int, i_s: int, end: int, fps: float, tension: float, delay_s: float,
          substeps: int, iterations: int, predicted: float | None, until_release: bool):
@@ -459,17 +471,17 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
                               + [("rigid_body.kinematic", 0, np.array([fs - 1, fs], float),
                                   np.array([1.0, 0.0]))]))
     bob.location = pos[0].tolist()
-    # Joints with the tension schedule keyed on their springs.  Known limitation: once the keyed gains
-    # change (the relaxation after the tense phase) two runs can differ by up to about 2 cm, more often
-    # on a loaded machine: Blender hands the new gains to Bullet on a frame that depends on its threads
-    # (constant gains: 0 of 79 repeated runs differ; the relaxing schedule: 25-38 of 79 with four busy
-    # processes, the first difference always inside the ramp).  Keying the Empties' location too (so
-    # the depsgraph orders their animation before the simulation) did not change it; setting the gains
-    # from Python between frames crashes Blender (exit 139).
+    # Joints, their springs at the schedule's first gains.  The schedule is not keyed: Blender's
+    # animation system writes keyed spring gains straight into Bullet from its own evaluation thread, so
+    # a keyed change reaches the step of its own frame or of the next one, whichever thread runs first
+    # (two runs then differed by up to 1 mm on a loaded machine).  :func:`_set_gains` writes them from
+    # this thread between the frames instead.
     contact_s = 0.0 if predicted is None else max(0.0, (predicted - fs) / fps)
     sched = rd.tension_schedule(tension, contact_s)
     key_frames = np.array([fs + t * fps for t, _w in sched])
-    gains = [rag.gains(w) for _t, w in sched]
+    gains = np.array([rag.gains(w) for _t, w in sched])     # (keys, stiffness|damping, N, 3)
+    stiff0, damp0 = gains[0]
+    joints = []
     for i in np.flatnonzero(rag.parents >= 0):
         e = world.joint(f"AR.joint.{rag.roles[i]}")
         m = np.eye(4)
@@ -480,7 +492,6 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
         c.spring_type = "SPRING2"
         c.object1, c.object2 = objs[rag.parents[i]], objs[i]
         c.disable_collisions = True
-        curves = []
         for k, a in enumerate("xyz"):
             setattr(c, f"use_limit_lin_{a}", True)
             setattr(c, f"limit_lin_{a}_lower", 0.0)
@@ -489,11 +500,9 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
             setattr(c, f"limit_ang_{a}_lower", float(rag.lower[i, k]))
             setattr(c, f"limit_ang_{a}_upper", float(rag.upper[i, k]))
             setattr(c, f"use_spring_ang_{a}", True)
-            curves.append((f"rigid_body_constraint.spring_stiffness_ang_{a}", 0, key_frames,
-                           np.array([g[0][i, k] for g in gains])))
-            curves.append((f"rigid_body_constraint.spring_damping_ang_{a}", 0, key_frames,
-                           np.array([g[1][i, k] for g in gains])))
-        world.actions.append(_key(e, f"AR.joint.{rag.roles[i]}", curves, interpolation=1))
+            setattr(c, f"spring_stiffness_ang_{a}", float(stiff0[i, k]))
+            setattr(c, f"spring_damping_ang_{a}", float(damp0[i, k]))
+        joints.append((int(i), e))
     t_built = time.perf_counter()
 
     order = [ob.name for ob in world.bodies.objects]
@@ -504,7 +513,17 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
     delay = int(math.ceil(delay_s * fps))
     done = n_frames
     stepping = 0.0
+    now = gains[0]
     for f in range(f0, fe + 1):
+        j = int(np.searchsorted(key_frames, f, side="right"))
+        if 0 < j < len(key_frames):     # linear between the schedule's keys, held outside them
+            u = (f - key_frames[j - 1]) / (key_frames[j] - key_frames[j - 1])
+            g = gains[j - 1] + u * (gains[j] - gains[j - 1])
+        else:
+            g = gains[min(j, len(key_frames)) - 1] if j else gains[0]
+        if not np.array_equal(g, now):
+            _set_gains(joints, g)
+            now = g
         t = time.perf_counter()
         sc.frame_set(f)
         stepping += time.perf_counter() - t
