@@ -56,22 +56,29 @@ def _capture_floors(name: str):
 
 @pytest.mark.parametrize("name", sorted(CLIPS))
 def test_the_capture_stands_on_its_own_floor(addon, name):
-    """Where the capture's foot is still (its centre under 5 cm/s) and low, the instrument reads it on
-    the floor: its lowest point within 1 cm of the floor under it on at least 95% of 40 random such
-    frames.  (With the floor taken as the 5th percentile of each foot's lowest point over the clip, the
-    CMU walk's standing feet read 3 cm up, CMU 131's 6 cm: the floor is where the capture rests its feet,
-    and those floors are not level.)"""
+    """Where the capture's foot is still (its centre under 5 cm/s) and low, or stands still for a quarter
+    of a second or more at whatever height, the instrument reads it on the floor: its lowest point
+    within 1 cm of the floor under it on at least 95% of up to 20 random frames of each kind and foot.
+    (With the floor taken as the 5th percentile of each foot's lowest point over the clip, the CMU
+    walk's standing feet read 3 cm up, CMU 131's 6 cm; with the still frames limited to the lower half
+    of the clip's heights, the Eyes, JAPAN fighter's standing feet read 2-4 cm up, CMU 131's last
+    second 4-5 cm: the floor is where the capture rests its feet, and those floors are not level.)"""
     _arm, _scene, cap, fps, mpu, floors = _capture_floors(name)
     heights = []
     for s in quality.SIDES:
         pts = cap.motion.points[:, cap.body.feet[s]] * mpu
         low = pts[..., 2].min(1)
         speed = np.linalg.norm(np.gradient(pts.mean(1), axis=0), axis=-1) * fps
-        still = np.flatnonzero((speed < 0.05) & (low <= np.median(low)))
-        if len(still) < 10:
-            continue
-        pick = RNG.choice(still, size=min(20, len(still)), replace=False)
-        heights += list(low[pick] - floors[s][pick])
+        slow = speed < 0.05
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], slow.astype(np.int8), [0]])))
+        standing = [np.arange(a, b) for a, b in zip(edges[::2], edges[1::2], strict=True)
+                    if b - a >= 0.25 * fps]
+        for still in (np.flatnonzero(slow & (low <= np.median(low))),
+                      np.concatenate(standing) if standing else np.array([], int)):
+            if len(still) < 10:
+                continue
+            pick = RNG.choice(still, size=min(20, len(still)), replace=False)
+            heights += list(low[pick] - floors[s][pick])
     assert len(heights) >= 20, f"{name}: too few still frames"
     on = np.abs(np.array(heights)) <= TOL_M
     assert on.mean() >= 0.95, (name, np.round(np.array(heights)[~on] * 100, 1))
@@ -141,7 +148,9 @@ def cases(request):
 
 def test_both_feet_on_the_floor_at_the_key(cases):
     """Section III-B: in the sustained pose both feet's lowest contact points are within 1 cm of the
-    floor under them (where the mocap rests that foot around its source frame)."""
+    floor under them (where the mocap rests that foot around its source frame), the planted foot's
+    within 1 cm of it or of the mocap's own foot on the impact frame (the mocap stands a foot 1-1.5 cm
+    below its resting median on some frames: CMU 02_01 frame 124, CMU 131 frame 210)."""
     for clip, i, res, sus in cases:
         mpu = clip.model.metres_per_unit
         floors = foot_floors(clip.model.foot_points(clip.world), clip.planted, clip.ground, res.feet_from,
@@ -149,7 +158,9 @@ def test_both_feet_on_the_floor_at_the_key(cases):
         feet = feet_of(clip, sus)
         for s in "lr":
             h = feet[s][:, 2].min() - floors[s] * mpu
-            assert abs(h) <= TOL_M, (clip.name, i, s, h)
+            own = feet_of(clip, clip.world[i])[s][:, 2].min() - floors[s] * mpu
+            assert abs(h) <= TOL_M or (res.planted_at_impact[s] and abs(h - own) <= TOL_M), (
+                clip.name, i, s, h, own)
 
 
 def test_free_foot_lands_as_the_mocap_plants_it(cases):

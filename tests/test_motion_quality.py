@@ -39,15 +39,17 @@ AT_MOST = {
     "seam_return_position": 2,      # 2 / 1
     "return_monotonic": 41,
     "return_foot_speed": 38,
-    # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor and toe tips.
-    "foot_height_sustain": 111,
-    "foot_height_impact": 110,
-    "planted_lift": 75,
-    "planted_slide": 77,
-    "balance_sustain_de_leva": 31,   # 31 / 30
-    "balance_impact_de_leva": 28,    # 28 / 27
-    "balance_sustain_dempster": 33,
-    "balance_impact_dempster": 32,
+    # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor (where the
+    # capture rests each foot, at whatever height) and toe tips.  The floor that sees resting feet at
+    # any height also sees more of them planted: planted slide counts 87 where it counted 77.
+    "foot_height_sustain": 55,
+    "foot_height_impact": 56,
+    "planted_lift": 74,
+    "planted_slide": 87,
+    "balance_sustain_de_leva": 26,   # 26 / 25
+    "balance_impact_de_leva": 27,    # 27 / 26
+    "balance_sustain_dempster": 29,
+    "balance_impact_dempster": 31,
 }
 
 

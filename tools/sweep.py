@@ -135,7 +135,8 @@ def run(selected: list[dict], log=print) -> dict:
                 c.update(status="baked", failed=rep["failed"],
                          figures={k: {"value": f["value"], "bound": f["bound"], "pass": f["pass"],
                                       **({"frame": f["frame"]} if "frame" in f else {}),
-                                      **({"bone": f["bone"]} if "bone" in f else {})}
+                                      **({"bone": f["bone"]} if "bone" in f else {}),
+                                      **({"capture": f["capture"]} if "capture" in f else {})}
                                   for k, f in rep["figures"].items()},
                          worst_bone=rep["figures"]["bone_speed"]["worst"][0])
             except (bake.BakeError, check.CheckError) as exc:

@@ -69,7 +69,10 @@ SEAM_FLOOR_M_S = 0.5
 SEAM_FLOOR_DEG_S = 200.0
 #: Frames either side of a key that count as its neighbours (the key's own +-1 frames belong to the jump).
 SEAM_NEIGHBOURS = (3, 4, 5, 6)
-#: Feet: height at the keys, lift and slide of planted feet, all within FOOT_TOL_M.
+#: Feet: height at the keys, lift and slide of planted feet, all within FOOT_TOL_M.  At a key a foot is
+#: on the floor within FOOT_TOL_M of it, or within FOOT_TOL_M of the capture's own foot where the capture
+#: has that foot down (within PLANT_HEIGHT_M of the floor): the mocap's lowest point wanders 1-1.5 cm
+#: between a resting foot and the same foot shuffling, which no one floor height reads within 1 cm.
 FOOT_TOL_M = 0.01
 #: Return foot speed bound: RETURN_FOOT_FACTOR x the capture's fastest foot in the window.
 RETURN_FOOT_FACTOR = 1.25
@@ -79,16 +82,20 @@ PLANT_HEIGHT_M = 0.03
 PLANT_SPEED_M_S = 0.4
 SUPPORT_HEIGHT_M = 0.03
 #: The floor under a foot is where the capture rests that foot around the frame measured: the median of
-#: its lowest point over the frames within FLOOR_WINDOW_S where it is still (its centre slower than
-#: FLOOR_STILL_M_S) and in the lower half of its heights (not a foot held still in the air), or over the
-#: FLOOR_MIN_STILL such frames nearest in time; with fewer in the whole capture, the FLOOR_PERCENTILE of
-#: its lowest point.  The captures' floors are not level planes: a standing foot rests 2-4 cm higher at
-#: one end of a walk than at the other (the CMU walks, the Eyes, JAPAN sneak), and a low percentile over
-#: every frame reads the swing's dips; either would read the capture's own standing foot as in the air.
+#: its lowest point over the frames within FLOOR_WINDOW_S where it rests (its centre slower than
+#: FLOOR_STILL_M_S for at least FLOOR_REST_S, and no more than FLOOR_RAISED_M above the other foot: not a
+#: foot held up in a guard or a slow step), or over the FLOOR_MIN_STILL such frames nearest in time; with
+#: fewer in the whole capture, the FLOOR_PERCENTILE of its lowest point.  The captures' floors are not
+#: level planes: both feet stand 6-9 cm higher at one end of CMU 131 or the Eyes, JAPAN sneak than at
+#: the other, 2-5 cm on the other clips, and a low percentile over every frame reads the swing's dips;
+#: either would read the capture's own standing foot as in the air.
 FLOOR_STILL_M_S = 0.2
-FLOOR_WINDOW_S = 0.5
+FLOOR_REST_S = 0.1
+FLOOR_RAISED_M = 0.06
+FLOOR_WINDOW_S = 0.3
 FLOOR_MIN_STILL = 5
 FLOOR_PERCENTILE = 5.0
+FLOOR_REST_PERCENTILE = 35.0
 #: Balance: a margin this much below the capture's (numerical noise) still counts as not worse.
 MARGIN_TOL_M = 0.001
 #: Return: growth of the mean joint-angle displacement per frame tolerated as noise.
@@ -680,13 +687,18 @@ def foot_floors(capture: Motion, bm: BodyMap, fps: float, metres_per_unit: float
     where the capture rests that foot around then (:data:`FLOOR_WINDOW_S`), the floor the feet are
     measured against (Section III-B)."""
     mpu = float(metres_per_unit)
+    lows = {s: (capture.points[:, bm.feet[s], 2] * mpu).min(1) for s in SIDES}
     out = {}
     for s in SIDES:
         pts = capture.points[:, bm.feet[s]] * mpu
-        low = pts[..., 2].min(1)
+        low = lows[s]
         nf = len(low)
+        other = np.min([lows[o] for o in SIDES if o != s], axis=0)
         v = np.linalg.norm(np.gradient(pts.mean(1), axis=0), axis=-1) * fps if nf >= 2 else np.zeros(nf)
-        still = np.flatnonzero((v < FLOOR_STILL_M_S) & (low <= np.median(low)))
+        rest = np.zeros(nf, bool)
+        for a, b in _runs(v < FLOOR_STILL_M_S):
+            rest[a:b] = b - a >= max(FLOOR_MIN_STILL, FLOOR_REST_S * fps)
+        still = np.flatnonzero(rest & (low <= other + FLOOR_RAISED_M))
         if len(still) < FLOOR_MIN_STILL:
             out[s] = np.full(nf, float(np.percentile(low, FLOOR_PERCENTILE)))
             continue
@@ -696,10 +708,10 @@ def foot_floors(capture: Motion, bm: BodyMap, fps: float, metres_per_unit: float
         floor = np.empty(nf)
         for k in range(nf):
             if hi[k] - lo[k] >= FLOOR_MIN_STILL:
-                floor[k] = np.median(low[still[lo[k]:hi[k]]])
+                floor[k] = np.percentile(low[still[lo[k]:hi[k]]], FLOOR_REST_PERCENTILE)
             else:
                 near = still[np.argsort(np.abs(still - k), kind="stable")[:FLOOR_MIN_STILL]]
-                floor[k] = np.median(low[near])
+                floor[k] = np.percentile(low[near], FLOOR_REST_PERCENTILE)
         out[s] = floor
     return out
 
@@ -826,10 +838,11 @@ def _feet_figures(w: _Window) -> dict[str, dict]:
         floor = w.floors[s]
         for key in ("sustain", "impact"):
             k = w.at(key)
-            h = float(low_r[k] - floor[k])
-            figs[f"foot_height_{key}_{s}"] = _figure("foot_height", h, FOOT_TOL_M, abs(h) <= FOOT_TOL_M, "m",
-                                                     capture=float(low_c[k] - floor[k]),
-                                                     frame=float(frames[k]))
+            h, hc = float(low_r[k] - floor[k]), float(low_c[k] - floor[k])
+            as_capture = abs(hc) <= PLANT_HEIGHT_M and abs(h - hc) <= FOOT_TOL_M
+            figs[f"foot_height_{key}_{s}"] = _figure("foot_height", h, FOOT_TOL_M,
+                                                     abs(h) <= FOOT_TOL_M or as_capture, "m", capture=hc,
+                                                     as_capture=as_capture, frame=float(frames[k]))
         vh_c = np.linalg.norm(np.gradient(cen_c[:, :2], axis=0), axis=-1) * fps
         planted = ((low_c - floor) <= PLANT_HEIGHT_M) & (vh_c <= PLANT_SPEED_M_S)
         lift, slide, lift_f, slide_f, n_planted = _planted_lift_and_slide(w, planted, low_r, low_c,
