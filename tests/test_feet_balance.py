@@ -286,3 +286,28 @@ def test_feet_and_balance_at_the_keys_on_random_bakes(baked):
         assert n and ok >= share * n, (prefix, ok, n)
     ok, n = _share(baked, "first_contact")
     assert ok == n, "a ball touched something before the arm"
+
+
+#: Sweep cases (``tools/sweep.py`` index -> the free foot) whose free foot the core puts down at its
+#: look-ahead while the capture's is still in the air, the capture landing it 10-30 cm further on within
+#: the window: the Eyes, JAPAN provocation at 24 fps, the heel-drop kick at 60 fps, the sneak at 30 fps.
+LOOK_AHEAD_CASES = {91: "l", 161: "r", 222: "r"}
+
+
+@pytest.mark.parametrize("index", sorted(LOOK_AHEAD_CASES))
+def test_a_foot_put_down_ahead_steps_to_the_captures_landing(addon, index):
+    """Section III-B with V-A: a foot put down at its look-ahead position while the capture's is in the
+    air then steps with the capture's swing to where the capture lands it, so over the capture's planted
+    frames (the instrument's own reading) it slides no more than 1 cm; standing still until the capture
+    landed and then gliding to it, the same foot slid 10-29 cm."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sweep
+
+    clips = sorted(MOCAP_DIR.glob("*.bvh"))
+    if {p.stem for p in clips} < set(CLIPS):
+        pytest.skip(f"the seven real clips are not all in {MOCAP_DIR}")
+    case = next(c for c in sweep.assign_rates(sweep.cases(clips)) if c["index"] == index)
+    sweep.run([case], log=lambda *a, **k: None)
+    assert case["status"] == "baked", case.get("reason")
+    slide = case["figures"][f"planted_slide_{LOOK_AHEAD_CASES[index]}"]
+    assert slide["value"] <= TOL_M, slide

@@ -34,18 +34,19 @@ AT_MOST = {
     "seam_recognize_angular": 3,
     "seam_startle_position": 2,
     "seam_startle_angular": 1,
-    "seam_sustain_position": 40,
+    "seam_sustain_position": 39,
     "seam_sustain_angular": 12,     # 12 / 11
     "seam_return_position": 2,      # 2 / 1
     "return_monotonic": 41,
-    "return_foot_speed": 38,
+    "return_foot_speed": 37,
     # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor (where the
     # capture rests each foot, at whatever height) and toe tips.  The floor that sees resting feet at
-    # any height also sees more of them planted: planted slide counts 87 where it counted 77.
+    # any height also sees more of them planted: planted slide counted 87 where it counted 77 (81 with
+    # the look-ahead feet's steps).
     "foot_height_sustain": 55,
     "foot_height_impact": 56,
-    "planted_lift": 74,
-    "planted_slide": 87,
+    "planted_lift": 73,
+    "planted_slide": 81,
     "balance_sustain_de_leva": 26,   # 26 / 25
     "balance_impact_de_leva": 27,    # 27 / 26
     "balance_sustain_dempster": 29,

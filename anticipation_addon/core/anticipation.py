@@ -668,6 +668,10 @@ class AnticipationPoses:
     #: sustained pose (:func:`foot_sources`: the impact frame for a planted foot, the look-ahead frame or
     #: the landing after it for a free one); the mocap's foot stands there from that frame on.
     feet_from: dict[str, int] = field(default_factory=dict)
+    #: the free feet put down at their look-ahead position, the mocap landing them too far or too late
+    #: (:func:`_stride_fallback`); their key's ground position is the mocap's on ``impact_index +
+    #: lookahead``.
+    placed_ahead: tuple[str, ...] = ()
 
     def report(self, model: RigModel) -> dict:
         out = self.sustained.report(model.metres_per_unit)
@@ -821,4 +825,4 @@ def anticipate(model: RigModel, pose: PoseChannels, world: np.ndarray, fps: floa
     startle = None if si is None else startle_pose(model, world[si], frame_channels(pose, si), threat)
     return AnticipationPoses(impact_index=fi, origination=ch, sustained=sustained, startle=startle,
                              startle_index=si, planted_at_impact=planted_fi, notes=notes, lookahead=la,
-                             feet_from=src)
+                             feet_from=src, placed_ahead=tuple(sorted(place)))

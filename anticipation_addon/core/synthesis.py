@@ -54,7 +54,7 @@ import numpy as np
 from scipy.linalg import LinAlgError
 from scipy.linalg.lapack import dgtsv
 
-from .anticipation import AnticipationPoses, foot_point_indices
+from .anticipation import AnticipationPoses, foot_point_indices, point_rig
 from .body import com_weights
 from .contact import HEIGHT_TOL_M, clamp_into_polygon, padded_margins, support_polygons
 from .fk import world_matrices
@@ -401,6 +401,35 @@ def _swing_sources(win: _Window, poses: AnticipationPoses, model: RigModel,
     return out
 
 
+def _look_ahead_steps(win: _Window, poses: AnticipationPoses, model: RigModel, win_world: np.ndarray) -> None:
+    """Give each foot put down at its look-ahead while the mocap's is still in the air (Section III-B:
+    low there, or landing too far or too late) its step to the mocap's landing
+    (:func:`_look_ahead_step`) in ``win.steps``, where its leg reaches along the way: from the held
+    pose's hip, as the return takes it back to the mocap's, to the step's ankle, within
+    :data:`SOFT_REACH` of the leg.  A longer step (a lunge the body has not followed) would stretch the
+    knee straight and snap it; that foot stays and is taken to the mocap's by the return."""
+    held = world_matrices(model.skeleton, poses.sustained.pose)[0]
+    key = model.points(held[None])
+    moc = model.points(win_world)
+    legs = point_rig(model, held).leg_lengths
+    for s, j in poses.feet_from.items():
+        if s in poses.placed_ahead:      # its ground position is the look-ahead's, its sole the landing's
+            j = poses.impact_index + poses.lookahead
+        i = int(j) - win.first
+        if poses.planted_at_impact.get(s, True) or not 0 <= i < win.k or win.flags[s][i]:
+            continue
+        step = _look_ahead_step(win.flags[s], win.impact, i)
+        if step is None:
+            continue
+        span = slice(step.a0, step.b + 1)
+        clock = _step_clock([step], win.k)[span, 0]
+        ankle_m, off = moc[f"ankle_{s}"], key[f"ankle_{s}"][0] - moc[f"ankle_{s}"][step.src]
+        ankle = _sample(ankle_m, clock) + (1.0 - step.e[span, None]) * off
+        hip = key[f"hip_{s}"][0] + win.w_ret[span, None] * (moc[f"hip_{s}"][span] - key[f"hip_{s}"][0])
+        if np.linalg.norm(ankle - hip, axis=1).max() <= SOFT_REACH[0] * sum(legs[s]):
+            win.steps[s] = step
+
+
 def _swing_time(win: _Window, source: dict[str, int], columns: list[str]) -> np.ndarray | None:
     """(W, C) for each foot column (its side in ``columns``) the window index of the mocap frame its
     sustained key's track shows: real time, except for a foot whose key pose comes from the mocap's
@@ -432,6 +461,7 @@ class _Step:
     b: int
     rho: np.ndarray
     e: np.ndarray
+    src: int | None = None      # a foot put down at its look-ahead: the mocap frame its pose came from
 
 
 def _step_of(planted: np.ndarray, impact: int) -> _Step | None:
@@ -461,6 +491,42 @@ def _step_of(planted: np.ndarray, impact: int) -> _Step | None:
     return _Step(impact, a0, b, rho, ease((idx - a0) / max(b - a0, 1)))
 
 
+def _look_ahead_step(planted: np.ndarray, impact: int, src: int) -> _Step | None:
+    """The step of a foot the mocap has in the air at the impact (window index ``impact``) that was put
+    down at its look-ahead, the mocap's frame ``src``, because the mocap lands it too far or too late
+    for the key (Section III-B, :func:`.anticipation.foot_sources`): from the impact it lifts and goes
+    on with the mocap's swing from ``src`` in time eased to reach the mocap's landing as the mocap does
+    (:func:`_follow_steps`), instead of standing where it was put down until the mocap lands and then
+    gliding there along the planted foot.  None when the mocap's foot lands after the window."""
+    n = len(planted)
+    if planted[impact] or not impact < src < n - 1:
+        return None
+    land = np.flatnonzero(planted[src:])
+    if len(land) == 0 or src + int(land[0]) >= n - 1:
+        return None
+    b = src + int(land[0])
+    idx = np.arange(n)
+    return _Step(src, impact, b, np.zeros(n), ease((idx - impact) / max(b - impact, 1)), src=src)
+
+
+def _step_clock(steps: list[_Step], n: int) -> np.ndarray:
+    """(W, C) the window index of the mocap frame each column's step shows on each frame: real time,
+    except for a look-ahead step (:func:`_look_ahead_step`), whose mocap runs from its source frame at
+    the lift-off, from rest, to its landing at real-time pace (a cubic in time with those ends), so the
+    foot lands as and when the mocap's does."""
+    idx = np.arange(n, dtype=float)
+    out = np.repeat(idx[:, None], len(steps), axis=1)
+    for c, st in enumerate(steps):
+        if st.src is None:
+            continue
+        span = max(st.b - st.a0, 1)
+        d = min((st.src - st.a0) / span, 0.6)     # g(0) = d, g'(0) = 0, g(1) = g'(1) = 1: increasing
+        u = np.clip((idx - st.a0) / span, 0.0, 1.0)
+        g = d + (2.0 - 3.0 * d) * u ** 2 + (2.0 * d - 1.0) * u ** 3
+        out[:, c] = np.where(idx <= st.b, st.a0 + span * g, idx)
+    return out
+
+
 def _follow_steps(path: np.ndarray, moc: np.ndarray, held: np.ndarray, steps: list[_Step | None],
                   w_ret: np.ndarray, hold_from: int, rotations: bool = False) -> np.ndarray:
     """The feet's tracks (W, T, 3) or (W, T, 4) that do not slide when the mocap steps after the impact
@@ -484,15 +550,23 @@ def _follow_steps(path: np.ndarray, moc: np.ndarray, held: np.ndarray, steps: li
     e = np.stack([steps[j].e for j in cols], axis=1)
     moc, held = moc[:, cols], held[cols]
     at_imp = moc[imp, np.arange(len(cols))]                              # (C, ...)
+    clock = _step_clock([steps[j] for j in cols], n)
+    moc_t = np.stack([_sample(moc[:, c], clock[:, c], rotations) for c in range(len(cols))], axis=1)
     if rotations:
         moved = quaternion_multiply(moc, quat_conj(at_imp))             # the mocap foot's turn since imp
         ident = np.array([1.0, 0.0, 0.0, 0.0])                          # (slerp broadcasts)
         early = quaternion_multiply(slerp(ident, moved, rho), held)
         off = quaternion_multiply(quat_conj(at_imp), held)
-        late = quaternion_multiply(moc, slerp(off, ident, e))
+        late = quaternion_multiply(moc_t, slerp(off, ident, e))
     else:
         early = held + rho[..., None] * (moc - at_imp)
-        late = moc + (1.0 - e)[..., None] * (held - at_imp)
+        late = moc_t + (1.0 - e)[..., None] * (held - at_imp)
+        # A look-ahead step's foot starts on the floor under the mocap's (higher) swinging foot: it never
+        # dips below the line from its own height to the landing's.
+        land = moc[np.array([steps[j].b for j in cols]), np.arange(len(cols))]
+        line = held[..., 2] + e * (land[..., 2] - held[..., 2])
+        ahead = np.array([steps[j].src is not None for j in cols])
+        late[..., 2] = np.where(ahead, np.maximum(late[..., 2], line), late[..., 2])
     hold = np.where(pre[..., None], early, late)
     out = path.copy()
     h, mo, wr = hold[hold_from:], moc[hold_from:], w_ret[hold_from:, None]
@@ -1429,6 +1503,7 @@ def synthesize(model: RigModel, clip: PoseChannels, world: np.ndarray, fps: floa
     max_h = HEIGHT_TOL_M / mpu         # the clip analysis' contact height (one polygon for both)
     win = _window(np.asarray(clip.frames, float), t, poses.startle is not None, planted, fps)
     win_world = world[win.sel]
+    _look_ahead_steps(win, poses, model, win_world)
     swing = _swing_sources(win, poses, model, win_world)             # free feet landing after a step
     blend = _blend_pose(model, clip, win, win_world, poses, swing)   # the displacement map, the feet's bones
     pts = _window_points(model, world, win, win_world, blend, t)
