@@ -81,14 +81,16 @@ RETURN_FOOT_FACTOR = 1.25
 PLANT_HEIGHT_M = 0.03
 PLANT_SPEED_M_S = 0.4
 SUPPORT_HEIGHT_M = 0.03
-#: The floor under a foot is where the capture rests that foot around the frame measured: the median of
-#: its lowest point over the frames within FLOOR_WINDOW_S where it rests (its centre slower than
-#: FLOOR_STILL_M_S for at least FLOOR_REST_S, and no more than FLOOR_RAISED_M above the other foot: not a
-#: foot held up in a guard or a slow step), or over the FLOOR_MIN_STILL such frames nearest in time; with
-#: fewer in the whole capture, the FLOOR_PERCENTILE of its lowest point.  The captures' floors are not
-#: level planes: both feet stand 6-9 cm higher at one end of CMU 131 or the Eyes, JAPAN sneak than at
-#: the other, 2-5 cm on the other clips, and a low percentile over every frame reads the swing's dips;
-#: either would read the capture's own standing foot as in the air.
+#: The floor under a foot is where the capture rests that foot around the frame measured: the
+#: FLOOR_REST_PERCENTILE of its lowest point (a little under the median: the mocap's lowest point rides
+#: 1-1.5 cm higher on some resting frames than on others) over the frames within FLOOR_WINDOW_S where it
+#: rests (its centre slower than FLOOR_STILL_M_S for at least FLOOR_REST_S, and no more than
+#: FLOOR_RAISED_M above the other foot: not a foot held up in a guard or a slow step), or over the
+#: FLOOR_MIN_STILL such frames nearest in time; with fewer in the whole capture, the FLOOR_PERCENTILE of
+#: its lowest point.  The captures' floors are not level planes: both feet stand 6-9 cm higher at one
+#: end of CMU 131 or the Eyes, JAPAN sneak than at the other, 2-5 cm on the other clips, and a low
+#: percentile over every frame reads the swing's dips; either would read the capture's own standing foot
+#: as in the air.
 FLOOR_STILL_M_S = 0.2
 FLOOR_REST_S = 0.1
 FLOOR_RAISED_M = 0.06
