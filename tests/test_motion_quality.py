@@ -20,25 +20,24 @@ bpy = pytest.importorskip("bpy")
 from conftest import CLIPS, MOCAP_DIR, ROOT, ensure_registered  # noqa: E402
 
 #: Bounds that hold on every bake of the sweep (issue 11's, as the instrument states them): the return's
-#: angular seam (on the bakes whose return ends inside the clip) and the first body part along the
-#: ball's path (the block).
-HOLD_EVERYWHERE = ("seam_return_angular", "first_contact")
+#: seams, position and angular (on the bakes whose return ends inside the clip), and the first body
+#: part along the ball's path (the block).
+HOLD_EVERYWHERE = ("seam_return_position", "seam_return_angular", "first_contact")
 #: Bounds not yet met on every bake (issue 11 is open for them): at most this many of the sweep's 235
 #: bakes may violate each: the most either Blender version gave (5.0 / 4.2 in the comments when they
 #: differ).  The recognition's and the startle's seams fail on one to three bakes each (CMU 131 at 30
 #: and 60 fps, the Eyes, JAPAN fighters at 24 and 120 fps).
 AT_MOST = {
-    "bone_speed": 37,
-    "pelvis_speed": 70,
+    "bone_speed": 38,      # 38 / 37
+    "pelvis_speed": 69,
     "seam_recognize_position": 1,
     "seam_recognize_angular": 3,
     "seam_startle_position": 2,
     "seam_startle_angular": 1,
     "seam_sustain_position": 39,
     "seam_sustain_angular": 12,     # 12 / 11
-    "seam_return_position": 2,      # 2 / 1
-    "return_monotonic": 41,
-    "return_foot_speed": 37,
+    "return_monotonic": 37,
+    "return_foot_speed": 39,
     # Feet and balance (Sections III-B, IV), measured with the instrument's capture floor (where the
     # capture rests each foot, at whatever height) and toe tips.  The floor that sees resting feet at
     # any height also sees more of them planted: planted slide counted 87 where it counted 77 (81 with

@@ -323,9 +323,21 @@ def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarra
         if sg.kind == "hold":
             out[m] = h
         else:
+            # The held pose rides the mocap as the return takes it back: toward the mocap carrying the
+            # hold's end displacement from it, by the same weight (Section V-B), so the displacement
+            # falls as the weight rises instead of growing where the mocap moves on.
+            i0 = int(np.flatnonzero(m)[0])
+            ref = now[max(i0 - 1, 0)]
+            h0 = h[0] if per_frame else h
             wm = w[m].reshape((-1,) + tail)
-            out[m] = slerp(h, now[m], np.broadcast_to(wm, now[m].shape[:-1])) if rotations else \
-                h + wm * (now[m] - h)
+            wb = np.broadcast_to(wm, now[m].shape[:-1]) if rotations else wm
+            if rotations:
+                ride = quaternion_multiply(now[m], quaternion_multiply(quat_conj(ref), h0))
+                out[m] = slerp(slerp(h, ride, wb), now[m], wb)
+            else:
+                ride = now[m] + (h0 - ref)
+                mid = h + wm * (ride - h)
+                out[m] = mid + wm * (now[m] - mid)
     return out
 
 
