@@ -411,11 +411,12 @@ def _place(ob: bpy.types.Object, m: np.ndarray) -> None:
     ob.rotation_quaternion = _quaternions(m[None, :3, :3])[0].tolist()
 
 
-def _set_gains(joints: list[tuple[int, bpy.types.Object]], gains: np.ndarray) -> None:
+def _set_gains(dg: bpy.types.Depsgraph, joints: list[tuple[int, bpy.types.Object]],
+               gains: np.ndarray) -> None:
     """Give the joints' springs ``gains`` (stiffness|damping, N, 3) before the next step (Section V-C, the
-    tension schedule).  They are written to the evaluated constraints, whose setters hand them to
-    Bullet's live constraints at once (the originals hold no live constraint)."""
-    dg = bpy.context.evaluated_depsgraph_get()
+    tension schedule).  They are written to the constraints evaluated in ``dg`` (the simulating scene's),
+    whose setters hand them to Bullet's live constraints at once (the originals hold no live
+    constraint)."""
     stiff, damp = gains
     for i, e in joints:
         c = e.evaluated_get(dg).rigid_body_constraint
@@ -522,7 +523,7 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
         else:
             g = gains[min(j, len(key_frames)) - 1] if j else gains[0]
         if not np.array_equal(g, now):
-            _set_gains(joints, g)
+            _set_gains(sc.view_layers[0].depsgraph, joints, g)
             now = g
         t = time.perf_counter()
         sc.frame_set(f)
