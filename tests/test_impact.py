@@ -216,6 +216,27 @@ def test_repeated_simulations_of_one_bake_are_identical(addon):
         assert r.shape == runs[0].shape and np.array_equal(r, runs[0])
 
 
+def test_the_tension_relaxes_on_schedule(addon, monkeypatch):
+    """Section V-C's tension schedule reaches Bullet mid-simulation: tense until TENSE_S after the
+    contact, then relaxing.  Against the same simulation with no relaxation the bodies are identical
+    through the tense phase and yield visibly (more than 1 cm somewhere) once the gains fall."""
+    from anticipation_addon.adapters.ragdoll import simulate
+    from anticipation_addon.core import ragdoll as rd
+
+    arm, scene, _thr, res = _bake(FIGHT, 60)
+    impact = int(res.markers["impact"])
+    relaxing = simulate(arm, scene, res.action, res.poses.threat, impact, until_release=False)
+    monkeypatch.setattr(rd, "RELAXED_FREQUENCY_FRACTION", 1.0)
+    tense = simulate(arm, scene, res.action, res.poses.threat, impact, until_release=False)
+    assert relaxing.contact_frame is not None
+    fps = scene.render.fps / scene.render.fps_base
+    ramp = relaxing.predicted_contact + rd.TENSE_S * fps      # the first frame whose gains differ
+    early = relaxing.frames <= np.floor(ramp)
+    gap = np.linalg.norm(relaxing.body_world[..., :3, 3] - tense.body_world[..., :3, 3], axis=-1).max(axis=1)
+    assert early.any() and np.array_equal(relaxing.body_world[early], tense.body_world[early])
+    assert gap[~early].max() > 0.01, gap      # metres: the body world matrices are metric
+
+
 def test_a_miss_changes_nothing(addon):
     """A ball that passes the character by (its collision point 1.5 m to the side of the head, on the
     same course) touches nothing: the bake's hold and return stay, no contact marker is added."""
