@@ -65,6 +65,18 @@ def import_clip(name: str):
     return obj
 
 
+def sweep_tool():
+    """(``tools/sweep.py`` as a module, the seven real clips' paths sorted); skips the test where the
+    clips are not all in :data:`MOCAP_DIR`."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sweep
+
+    clips = sorted(MOCAP_DIR.glob("*.bvh"))
+    if {p.stem for p in clips} < set(CLIPS):
+        pytest.skip(f"the seven real clips are not all in {MOCAP_DIR}")
+    return sweep, clips
+
+
 def ensure_registered() -> bool:
     """Register the add-on as Blender would (its CLASSES, properties, handlers and hooks) unless it is;
     True if this call registered it."""

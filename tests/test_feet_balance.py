@@ -15,8 +15,6 @@ Three layers, each against an independent reference:
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 from test_rules import clip_data, make_threat, solve
@@ -28,7 +26,7 @@ from anticipation_addon.core.fk import world_matrices
 
 bpy = pytest.importorskip("bpy")
 
-from conftest import CLIPS, MOCAP_DIR, ROOT, ensure_registered, import_clip  # noqa: E402
+from conftest import CLIPS, ensure_registered, import_clip, sweep_tool  # noqa: E402
 
 WALKS = ("cmu_02_01_walk", "cmu_131_01_start_walk_stop_3dsmax")
 #: The issue's tolerance for a foot on the floor, a planted foot's rise and slide (m).
@@ -252,12 +250,7 @@ BAKES = 8
 @pytest.fixture(scope="module")
 def baked():
     ensure_registered()
-    sys.path.insert(0, str(ROOT / "tools"))
-    import sweep
-
-    clips = sorted(MOCAP_DIR.glob("*.bvh"))
-    if {p.stem for p in clips} < set(CLIPS):
-        pytest.skip(f"the seven real clips are not all in {MOCAP_DIR}")
+    sweep, clips = sweep_tool()
     every = [c for c in sweep.cases(clips) if c["time_s"] >= c["ttc"] + 0.05]
     rng = np.random.default_rng(2026)
     picked = [every[int(i)] for i in sorted(rng.choice(len(every), size=BAKES, replace=False))]
@@ -300,12 +293,7 @@ def test_a_foot_put_down_ahead_steps_to_the_captures_landing(addon, index):
     air then steps with the capture's swing to where the capture lands it, so over the capture's planted
     frames (the instrument's own reading) it slides no more than 1 cm; standing still until the capture
     landed and then gliding to it, the same foot slid 10-29 cm."""
-    sys.path.insert(0, str(ROOT / "tools"))
-    import sweep
-
-    clips = sorted(MOCAP_DIR.glob("*.bvh"))
-    if {p.stem for p in clips} < set(CLIPS):
-        pytest.skip(f"the seven real clips are not all in {MOCAP_DIR}")
+    sweep, clips = sweep_tool()
     case = next(c for c in sweep.assign_rates(sweep.cases(clips)) if c["index"] == index)
     sweep.run([case], log=lambda *a, **k: None)
     assert case["status"] == "baked", case.get("reason")

@@ -11,13 +11,12 @@ bound are printed (``-s``).  A bake that refuses must say why in one line.
 from __future__ import annotations
 
 import re
-import sys
 
 import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from conftest import CLIPS, MOCAP_DIR, ROOT, ensure_registered  # noqa: E402
+from conftest import CLIPS, ensure_registered, sweep_tool  # noqa: E402
 
 #: Bounds that hold on every bake of the sweep (issue 11's, as the instrument states them): the return's
 #: seams, position and angular (on the bakes whose return ends inside the clip), and the first body
@@ -53,24 +52,13 @@ AT_MOST = {
 }
 
 
-def _sample() -> list[dict]:
-    """Every case of ``tools/sweep.py``: a threat every 0.5 s of each clip, the rates in turn."""
-    sys.path.insert(0, str(ROOT / "tools"))
-    import sweep
-
-    clips = sorted(MOCAP_DIR.glob("*.bvh"))
-    if {p.stem for p in clips} < set(CLIPS):
-        pytest.skip(f"the seven real clips are not all in {MOCAP_DIR}")
-    return sweep.assign_rates(sweep.cases(clips))
-
-
 @pytest.fixture(scope="module")
 def swept():
+    """Every case of ``tools/sweep.py`` (a threat every 0.5 s of each clip, the rates in turn), baked
+    and measured, with the sweep's summary."""
     ensure_registered()
-    sys.path.insert(0, str(ROOT / "tools"))
-    import sweep
-
-    selected = _sample()
+    sweep, clips = sweep_tool()
+    selected = sweep.assign_rates(sweep.cases(clips))
     meta = sweep.run(selected, log=lambda *a, **k: None)
     summary = sweep.summary(selected, meta)
     print()

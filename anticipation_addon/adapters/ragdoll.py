@@ -514,14 +514,9 @@ def _run(world: _World, rag: rd.Ragdoll, ball: rd.Ball, bodies_anim: np.ndarray,
     delay = int(math.ceil(delay_s * fps))
     done = n_frames
     stepping = 0.0
+    per_frame = rd.scheduled(key_frames, gains, np.arange(f0, fe + 1))
     now = gains[0]
-    for f in range(f0, fe + 1):
-        j = int(np.searchsorted(key_frames, f, side="right"))
-        if 0 < j < len(key_frames):     # linear between the schedule's keys, held outside them
-            u = (f - key_frames[j - 1]) / (key_frames[j] - key_frames[j - 1])
-            g = gains[j - 1] + u * (gains[j] - gains[j - 1])
-        else:
-            g = gains[min(j, len(key_frames)) - 1] if j else gains[0]
+    for f, g in zip(range(f0, fe + 1), per_frame, strict=True):
         if not np.array_equal(g, now):
             _set_gains(sc.view_layers[0].depsgraph, joints, g)
             now = g

@@ -689,11 +689,11 @@ def foot_floors(capture: Motion, bm: BodyMap, fps: float, metres_per_unit: float
     where the capture rests that foot around then (:data:`FLOOR_WINDOW_S`), the floor the feet are
     measured against (Section III-B)."""
     mpu = float(metres_per_unit)
-    lows = {s: (capture.points[:, bm.feet[s], 2] * mpu).min(1) for s in SIDES}
+    feet = {s: capture.points[:, bm.feet[s]] * mpu for s in SIDES}
+    lows = {s: p[..., 2].min(1) for s, p in feet.items()}
     out = {}
     for s in SIDES:
-        pts = capture.points[:, bm.feet[s]] * mpu
-        low = lows[s]
+        pts, low = feet[s], lows[s]
         nf = len(low)
         other = np.min([lows[o] for o in SIDES if o != s], axis=0)
         v = np.linalg.norm(np.gradient(pts.mean(1), axis=0), axis=-1) * fps if nf >= 2 else np.zeros(nf)

@@ -104,6 +104,18 @@ def tension_schedule(tension: float, contact_s: float) -> list[tuple[float, floa
     return [(0.0, w), (t1, w), (t1 + RELAX_S, w * RELAXED_FREQUENCY_FRACTION)]
 
 
+def scheduled(key_frames: np.ndarray, keys: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """``keys`` (K, ...) given on ``key_frames`` (K,) (increasing) on each of ``frames`` (F,): linear between
+    the keys, held before the first and after the last (the tension schedule's gains, frame by frame)."""
+    kf = np.asarray(key_frames, float)
+    f = np.asarray(frames, float)
+    j = np.searchsorted(kf, f, side="right")
+    lo, hi = np.clip(j - 1, 0, len(kf) - 1), np.clip(j, 0, len(kf) - 1)
+    span = kf[hi] - kf[lo]
+    u = np.where(span > 0.0, (f - kf[lo]) / np.where(span > 0.0, span, 1.0), 0.0)
+    return keys[lo] + u.reshape((-1,) + (1,) * (keys.ndim - 1)) * (keys[hi] - keys[lo])
+
+
 @dataclass
 class Ragdoll:
     """The bodies and joints of a character at the pose the simulation starts from (metres, kg).

@@ -54,7 +54,7 @@ import numpy as np
 from scipy.linalg import LinAlgError
 from scipy.linalg.lapack import dgtsv
 
-from .anticipation import AnticipationPoses, foot_point_indices, point_rig
+from .anticipation import PELVIS_EXTRA_M_S, AnticipationPoses, foot_point_indices, point_rig
 from .body import com_weights
 from .contact import HEIGHT_TOL_M, clamp_into_polygon, padded_margins, support_polygons
 from .fk import world_matrices
@@ -93,9 +93,6 @@ SOFT_REACH: tuple[float, float] = (0.999, 0.9995)
 #: A foot in the air at the impact swings to its landing in sped-up mocap time (:func:`_swing_time`)
 #: after a step whose ankle rises at most this much (m) above its landing (not after a kick).
 STEP_RISE_M: float = 0.25
-#: The most (m/s) the balance shift's fade adds to the pelvis's speed (the quality bound's allowance over
-#: the capture's own pelvis).
-PELVIS_EXTRA_M_S: float = 0.5
 #: A straight hand path (Section V-A-1) whose shoulder-wrist axis would turn faster than this (deg/s, and
 #: faster than the blended arm's) gives way to the blended arm in that blend segment: a quarter of the
 #: quality bound's 1,000 deg/s, the rest left to the elbow and the forearm, which turn faster than the
@@ -279,6 +276,19 @@ def _sample(values: np.ndarray, at: np.ndarray | tuple, rotations: bool = False)
     return values[i0] + f.reshape((-1,) + (1,) * (values.ndim - 1)) * (values[i1] - values[i0])
 
 
+def _on_clock(values: np.ndarray, clock: np.ndarray, rotations: bool = False) -> np.ndarray:
+    """``values`` (W, C, ...) with each column read on its own ``clock`` (W, C): the window index
+    (fractional) of the frame it shows on each frame (:func:`_sample`); a column on real time is
+    left as it is."""
+    out = values
+    real = np.arange(len(values), dtype=float)[:, None]
+    for c in np.flatnonzero((clock != real).any(axis=0)):
+        if out is values:
+            out = values.copy()
+        out[:, c] = _sample(values[:, c], clock[:, c], rotations)
+    return out
+
+
 def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarray], held: np.ndarray,
                   seg_idx: np.ndarray, w: np.ndarray, segs: list[Segment], ends_of: list[str],
                   rotations: bool = False) -> np.ndarray:
@@ -330,8 +340,8 @@ def _warped_blend(warped: np.ndarray, now: np.ndarray, disp: dict[str, np.ndarra
             ref = now[max(i0 - 1, 0)]
             h0 = h[0] if per_frame else h
             wm = w[m].reshape((-1,) + tail)
-            wb = np.broadcast_to(wm, now[m].shape[:-1]) if rotations else wm
             if rotations:
+                wb = np.broadcast_to(wm, now[m].shape[:-1])
                 ride = quaternion_multiply(now[m], quaternion_multiply(quat_conj(ref), h0))
                 out[m] = slerp(slerp(h, ride, wb), now[m], wb)
             else:
@@ -358,10 +368,7 @@ def _foot_track(seg_idx: np.ndarray, w: np.ndarray, segs: list[Segment], ends_of
     tracks: dict[tuple[str, str], np.ndarray] = {}
 
     def sped(name: str) -> np.ndarray:                  # (W, C, ...) the mocap on each column's swing time
-        if swing is None or name != "sus":
-            return moc
-        cols = [_sample(moc[:, c], swing[:, c], rotations) for c in range(moc.shape[1])]
-        return np.stack(cols, axis=1)
+        return moc if swing is None or name != "sus" else _on_clock(moc, swing, rotations)
 
     def track(name: str, kind: str) -> np.ndarray:      # (W, ...) a key's track on every frame
         if kind == MOCAP:
@@ -562,8 +569,7 @@ def _follow_steps(path: np.ndarray, moc: np.ndarray, held: np.ndarray, steps: li
     e = np.stack([steps[j].e for j in cols], axis=1)
     moc, held = moc[:, cols], held[cols]
     at_imp = moc[imp, np.arange(len(cols))]                              # (C, ...)
-    clock = _step_clock([steps[j] for j in cols], n)
-    moc_t = np.stack([_sample(moc[:, c], clock[:, c], rotations) for c in range(len(cols))], axis=1)
+    moc_t = _on_clock(moc, _step_clock([steps[j] for j in cols], n), rotations)
     if rotations:
         moved = quaternion_multiply(moc, quat_conj(at_imp))             # the mocap foot's turn since imp
         ident = np.array([1.0, 0.0, 0.0, 0.0])                          # (slerp broadcasts)
@@ -1448,8 +1454,8 @@ def _key_fade(win: _Window, fps: float, size_m: float) -> np.ndarray:
     then ride the body: a shift would stretch them onto their reach), eased in and out from each, so
     that the pelvis arrives at and leaves every key with its position and velocity continuous (a
     correction dropped in one frame pops).  The ease takes at least :data:`EDGE_S`, and long enough that
-    a shift of ``size_m`` (m) adds at most :data:`PELVIS_EXTRA_M_S` to the pelvis's speed (an ease over
-    ``L`` peaks at ``1.5 size / L``)."""
+    a shift of ``size_m`` (m) adds at most :data:`.anticipation.PELVIS_EXTRA_M_S` to the pelvis's speed
+    (an ease over ``L`` peaks at ``1.5 size / L``)."""
     idx = np.arange(win.k)
     keyed = np.isin(win.kinds, ("hold", "return")) | (idx == win.key_index["sus"]) | (idx == 0)
     if "st" in win.key_index:
